@@ -100,6 +100,14 @@ def test_final_solvers_agree_and_relinearization_converges(short_drive, short_re
     assert history[-1]["max_move_sigma"] < SmootherConfig().convergence_sigma
 
 
+def test_reference_attitude_is_left_out_when_its_imu_is_in_the_graph(short_result):
+    """By default the reference attitude enters only without reference IMU increments: the
+    reference computed it from that same IMU (SmootherConfig.use_attitude)."""
+    assert short_result.report["solver"]["factors_used"]["attitude"] is False
+    assert SmootherConfig(use_attitude=True).attitude_used(True) is True
+    assert SmootherConfig(use_attitude=False).attitude_used(False) is False
+
+
 def test_partial_estimates_while_streaming(short_result):
     parts = short_result.partials
     assert len(parts) >= 5
@@ -122,6 +130,7 @@ def test_without_reference_imu_increments_come_from_attitude_and_velocity(short_
     res = calibrate(log, SmootherConfig())
     assert res.report["solver"]["factors_used"]["increments_from"] == \
         "reference attitude and velocity"
+    assert res.report["solver"]["factors_used"]["attitude"] is True
     cmp = compare_with_truth(res, short_drive.truth)
     assert cmp["within_3_sigma"] >= 23 and cmp["nees"] < 51.2
 

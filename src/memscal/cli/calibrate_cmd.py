@@ -37,9 +37,20 @@ def register(sub) -> None:
                    help="keyframes per iSAM2 update while streaming (default 100)")
     p.add_argument("--no-increments", action="store_true",
                    help="leave out the angle/velocity increment factors (Z_Theta, Z_Va)")
-    p.add_argument("--no-attitude", action="store_true", help="leave out reference attitude")
+    att = p.add_mutually_exclusive_group()
+    att.add_argument("--attitude", action="store_true",
+                     help="use the reference attitude also when the log has reference IMU "
+                          "increments (by default only without them: the reference computes "
+                          "its attitude from that same IMU)")
+    att.add_argument("--no-attitude", action="store_true",
+                     help="leave out the reference attitude also without reference IMU data")
     p.add_argument("--no-velocity", action="store_true", help="leave out reference velocity")
     p.add_argument("--no-position", action="store_true", help="leave out reference position")
+    p.add_argument("--standstill", action="store_true",
+                   help="use the stretches where the car stands still (reference speed < "
+                        "0.05 m/s, no turn): their keyframes share one heading and have zero "
+                        "velocity. Only for a car that stood undisturbed: a turn of 0.1 mrad "
+                        "at rest moves the z-gyro bias by ~0.08 deg/h (docs/smoother.md)")
     p.add_argument("--solver", choices=("isam2", "lm"), default="isam2",
                    help="solver of the final relinearization passes (default isam2, QR)")
     p.add_argument("--truth", metavar="TRUTH.json",
@@ -58,8 +69,11 @@ def run(args) -> int:
 
     cfg = SmootherConfig(keyframe_dt_s=args.keyframe_dt, chunk_keyframes=args.chunk,
                          use_increments=not args.no_increments,
-                         use_attitude=not args.no_attitude, use_velocity=not args.no_velocity,
-                         use_position=not args.no_position, final_solver=args.solver)
+                         use_attitude=(True if args.attitude else False if args.no_attitude
+                                       else None),
+                         use_velocity=not args.no_velocity,
+                         use_position=not args.no_position,
+                         use_standstill=args.standstill, final_solver=args.solver)
     factory = load_coefficients(args.factory) if args.factory else None
     truth = load_coefficients(args.truth) if args.truth else None
     bar = Progress("calibrate", enabled=not args.quiet)
@@ -134,6 +148,12 @@ def _print_summary(result, truth, elapsed, args) -> None:
     print(np.array2string(c[fx.SL_KA].reshape(3, 3) * 1e6, precision=1))
     weak = result.report["observability"]["poorly_determined"]
     print(f"poorly determined (posterior/prior sigma > 0.5): {', '.join(weak) or 'none'}")
+    ss = result.report["standstill"]
+    if ss["used"]:
+        print(f"standstill: {ss['stretches']} stretches at rest, {ss['seconds']:.0f} s")
+        for a, b in ss["inconsistent_stretches"]:
+            print(f"warning: the car moved while at rest from {a:.1f} s to {b:.1f} s (chi2 "
+                  f"per dimension > {ss['chi2_limit']:g}); consider --no-standstill")
     if truth is not None:
         cmp = result.coefficients.report["truth_comparison"]
         print(f"against truth: {cmp['within_3_sigma']}/{cmp['coefficients']} within 3 sigma, "

@@ -53,6 +53,9 @@ def register(sub) -> None:
     for name in ("increments", "attitude", "velocity", "position"):
         p.add_argument(f"--no-{name}", action="store_true",
                        help=f"leave out the reference {name} factors")
+    p.add_argument("--standstill", action="store_true",
+                   help="use the stretches at rest (shared heading, zero velocity; see "
+                        "memscal calibrate --help)")
     p.add_argument("--instance", metavar="ID", help="service instance (default least busy)")
     p.add_argument("--chunk-bytes", type=int, default=1 << 20, metavar="N",
                    help="upload chunk size (default 1 MiB)")
@@ -114,6 +117,8 @@ def _options(args) -> dict:
     for name in ("increments", "attitude", "velocity", "position"):
         if getattr(args, f"no_{name}"):
             opts[f"use_{name}"] = False
+    if args.standstill:
+        opts["use_standstill"] = True
     if args.factory:
         opts["factory"] = load_coefficients(args.factory).to_json()
     if args.truth:

@@ -31,6 +31,31 @@ class SmootherConfig:
     from the reference attitude and velocity changes (in the differenced factors, or with
     ``"inflated"`` as relative factors of error sigma * sqrt(2 dt / tau)); switching the
     increments off then leaves absolute, inflated reference factors only.
+
+    Reference attitude (``use_attitude``): None (default) uses it only when the graph has
+    no reference IMU increments, where it carries the increment information; True or False
+    force it. A reference INS computes its attitude from the same IMU whose increments the
+    graph already holds, so its attitude errors are not independent of that IMU's bias, as
+    the Gauss-Markov model would take them; on simulated drives, where they are independent,
+    adding them still made the z-gyro bias error 2.4 % larger over 48 drives.
+
+    Standstill (``use_standstill``, off by default, see docs/smoother.md): a keyframe is at
+    rest when every reference sample within ``standstill_margin_s`` of it has a horizontal
+    speed below ``standstill_speed_m_s``, the reference attitude turns by less than
+    ``standstill_max_turn_rad`` over that window and, with a reference IMU, that IMU turns
+    relative to the Earth by less than ``standstill_max_rotation_rad`` (a turn of the
+    standing car that the anchor below would otherwise force into the gyro biases: 0.6 mrad
+    about the vertical within a minute moved the MEMS z-gyro bias by 0.42 deg/h without
+    this check). The keyframes of one stretch at rest share one pose (an anchor variable)
+    up to a white jitter (``standstill_position_jitter_m``; rotation about the local
+    vertical ``standstill_yaw_jitter_rad``, about the horizontal axes
+    ``standstill_tilt_jitter_rad``) and have zero ECEF velocity up to
+    ``standstill_velocity_sigma_m_s``. A standing car does not turn about the vertical,
+    whatever the reference's heading error does, so the z gyros meet the vertical Earth
+    rate directly: that determines the reference IMU's own z bias, which the MEMS z bias
+    otherwise inherits from its prior. Tilt is left nearly free: a car on its suspension
+    leans (a passenger shifting: 1e-4 rad), and a tight tilt anchor turned such a lean into
+    a horizontal gyro-bias error.
     """
 
     keyframe_dt_s: float = 1.0
@@ -40,10 +65,11 @@ class SmootherConfig:
     outer_iterations: int = 3
     convergence_sigma: float = 0.1
     final_solver: str = "isam2"         # "isam2" (batch, QR) or "lm" (Levenberg-Marquardt)
-    use_attitude: bool = True
+    use_attitude: bool | None = None    # None: only without reference IMU increments
     use_velocity: bool = True
     use_position: bool = True
     use_increments: bool = True
+    use_standstill: bool = False
     reference_error_model: str = "gauss_markov"
     reference_pos_tau_s: float = REF.POS_TAU_S
     reference_vel_tau_s: float = REF.VEL_TAU_S
@@ -61,6 +87,15 @@ class SmootherConfig:
     # the reference IMU's constant biases are estimated with these prior sigmas
     reference_gyro_bias_sigma_rad_s: float = REF.GYRO_BIAS_SIGMA_RAD_S
     reference_accel_bias_sigma_m_s2: float = REF.ACCEL_BIAS_SIGMA_M_S2
+    # standstill detection (reference speed and turn) and the standstill model
+    standstill_speed_m_s: float = 0.05
+    standstill_margin_s: float = 2.0
+    standstill_max_turn_rad: float = 1e-3
+    standstill_max_rotation_rad: float = 2e-5
+    standstill_yaw_jitter_rad: float = 2e-5
+    standstill_tilt_jitter_rad: float = 1e-3
+    standstill_position_jitter_m: float = 2e-3
+    standstill_velocity_sigma_m_s: float = 2e-3
     # used when the factory coefficients give no sigma / drift / noise model
     default_gyro_bias_sigma_rad_s: float = 1e-4
     default_accel_bias_sigma_m_s2: float = 0.1
@@ -71,3 +106,9 @@ class SmootherConfig:
     default_gyro_noise_rad_sqrt_s: float = 1e-4
     default_accel_noise_m_s_sqrt_s: float = 1e-3
     extra: dict = field(default_factory=dict)
+
+    def attitude_used(self, reference_imu_in_graph: bool) -> bool:
+        """Whether the reference attitude factors enter a graph (see ``use_attitude``)."""
+        if self.use_attitude is None:
+            return not reference_imu_in_graph
+        return bool(self.use_attitude)

@@ -9,6 +9,8 @@ Variables (gtsam.symbol_shorthand vocabulary, plus one letter of ours):
           matrices row-major (the coefficients-file model of docs/coefficients.md)
     RB    imuBias, symbol 'r': constant bias of the reference IMU [accel, gyro]; a
           navigation-grade reference still has ~0.01 deg/h, the size of what we estimate
+    S(k)  Pose3, symbol 's': the pose (body to ECEF) of a stretch at rest whose first
+          keyframe is k; its keyframes' poses scatter about it by a white jitter
 
 Data are corrected before preintegration with the current estimate (bg^, Kg^, per-interval
 drift d^): ``w_c = (I + Kg^)^-1 (w_meas - bg^ - dg^)``. Then, exactly to first order in the
@@ -24,7 +26,8 @@ gauss_markov_factor,
 drift_prior_factor, reference_imu_factor, reference_bias_prior, pose_prior,
 reference_pose_gm_factor,
 reference_velocity_gm_factor, velocity_prior, relative_pose_factor,
-velocity_change_factor, calibration_prior, linear.
+velocity_change_factor, calibration_prior, linear, S, standstill_pose_factor,
+standstill_velocity_factor.
 """
 
 from __future__ import annotations
@@ -294,6 +297,30 @@ def reference_velocity_gm_factor(k: int, vel_i, vel_j, phi_vel: float, q_vel_e):
     return linear((V(k), phi_vel * w), (V(k + 1), -w),
                   rhs=-w @ (np.asarray(vel_j) - phi_vel * np.asarray(vel_i)),
                   sigmas=np.ones(3))
+
+
+def S(k: int) -> int:
+    """Key of the anchor pose of the stretch at rest that starts at keyframe k."""
+    return gtsam.symbol("s", k)
+
+
+def standstill_pose_factor(k: int, run_start: int, c_bn, yaw_jitter_rad: float,
+                           tilt_jitter_rad: float, jitter_m: float):
+    """X(k) equals the anchor S(run_start) up to white jitter: rotation about the local
+    vertical ``yaw_jitter_rad``, about the horizontal axes ``tilt_jitter_rad``, position
+    ``jitter_m``. c_bn (3, 3): NED to body axes (the tangent's axes)."""
+    cov = np.zeros((6, 6))
+    cov[:3, :3] = c_bn @ np.diag([tilt_jitter_rad**2, tilt_jitter_rad**2,
+                                  yaw_jitter_rad**2]) @ c_bn.T
+    cov[3:, 3:] = np.eye(3) * jitter_m**2
+    return gtsam.BetweenFactorPose3(S(run_start), X(k), gtsam.Pose3(),
+                                    gtsam.noiseModel.Gaussian.Covariance(cov))
+
+
+def standstill_velocity_factor(k: int, sigma_m_s: float):
+    """Zero ECEF velocity at a keyframe at rest (the Earth-fixed frame turns with the car)."""
+    return gtsam.PriorFactorVector(V(k), np.zeros(3),
+                                   gtsam.noiseModel.Isotropic.Sigma(3, sigma_m_s))
 
 
 def calibration_prior(mean, sigma):

@@ -11,7 +11,8 @@ MEMS increments before preintegration; normal gravity (which contains the centri
 at each interval's midpoint is the preintegration's gravity vector.
 
 Public names: Keyframes, ReferenceAtKeyframes, select_keyframes, window, reference_at_keyframes,
-earth_terms_in_body, reference_imu_for_mems, mems_pose_in_ecef, AttitudeErrors.
+earth_terms_in_body, reference_imu_for_mems, mems_pose_in_ecef, AttitudeErrors, at_rest,
+rotation_in_window.
 """
 
 from __future__ import annotations
@@ -153,6 +154,60 @@ def reference_at_keyframes(ref: ReferenceNav, meta: LogMetadata, times: np.ndarr
     g_e[:-1] = 0.5 * (g_e[:-1] + g_e[1:])
     return ReferenceAtKeyframes(rot_eb, pos_e, vel_e, att_cov_b, pos_cov_b, vel_cov_e, g_e,
                                 att_cov_e, pos_cov_e, c_en)
+
+
+def rotation_in_window(imu: ImuSamples, ref: ReferenceNav, meta: LogMetadata,
+                       times: np.ndarray, margin_s: float) -> np.ndarray:
+    """(K,) rad: how far the IMU turned relative to the Earth over [t - margin, t + margin]
+    around each of ``times``: |sum of dtheta - Earth rate in body axes * dt| (the sensor's
+    own bias included: 0.01 deg/h is 2e-7 rad in 4 s for a navigation-grade IMU). NaN where
+    the IMU does not cover the window."""
+    lo_t, hi_t = times[0] - margin_s, times[-1] + margin_s
+    a, b = np.searchsorted(imu.time_s, [lo_t, hi_t])
+    a, b = max(a - 1, 0), min(b + 1, imu.time_s.size)
+    t = imu.time_s[a:b]
+    out = np.full(times.size, np.nan)
+    if t.size < 3:
+        return out
+    dt = np.diff(t, prepend=t[0] - (t[1] - t[0]))
+    we_b, _ = earth_terms_in_body(ref, meta, t)
+    rel = imu.dtheta_rad[a:b] - we_b * dt[:, None]
+    cum = np.vstack([np.zeros(3), np.cumsum(rel, axis=0)])
+    # samples whose intervals (t_i - dt_i, t_i] lie inside the window
+    i0 = np.searchsorted(t, times - margin_s, side="right")
+    i1 = np.searchsorted(t, times + margin_s, side="right")
+    ok = (times - margin_s >= t[0]) & (times + margin_s <= t[-1])
+    out[ok] = np.linalg.norm(cum[i1[ok]] - cum[i0[ok]], axis=1)
+    return out
+
+
+def at_rest(ref: ReferenceNav, times: np.ndarray, speed_m_s: float, margin_s: float,
+            max_turn_rad: float, rotation_rad: np.ndarray | None = None,
+            max_rotation_rad: float = np.inf) -> np.ndarray:
+    """(K,) bool: the car stands at keyframe ``times`` (s) by the reference: every reference
+    sample within ``margin_s`` has a horizontal speed below ``speed_m_s`` (m/s), and the
+    reference attitude turns by less than ``max_turn_rad`` from the first of them to the
+    last; with ``rotation_rad`` (rotation_in_window of the reference IMU), that is also
+    below ``max_rotation_rad``. A window the reference does not cover entirely is not at
+    rest."""
+    ref = window(ref, times[0] - margin_s, times[-1] + margin_s)
+    t = ref.time_s
+    if t.size < 2:
+        return np.zeros(times.size, bool)
+    moving = np.hypot(ref.vel_ned_m_s[:, 0], ref.vel_ned_m_s[:, 1]) >= speed_m_s
+    cum = np.concatenate([[0], np.cumsum(moving)])
+    lo = np.searchsorted(t, times - margin_s, side="left")
+    hi = np.searchsorted(t, times + margin_s, side="right")        # samples lo..hi-1
+    covered = (times - margin_s >= t[0]) & (times + margin_s <= t[-1]) & (hi - lo >= 2)
+    lo_c, hi_c = np.clip(lo, 0, t.size - 1), np.clip(hi - 1, 0, t.size - 1)
+    q0, q1 = ref.quat_bn[lo_c], ref.quat_bn[hi_c]
+    # rotation angle between the two attitudes: 2 acos |<q0, q1>|
+    dot = np.clip(np.abs(np.sum(q0 * q1, axis=1)), 0.0, 1.0)
+    turn = 2.0 * np.arccos(dot)
+    rest = covered & (cum[hi] - cum[lo] == 0) & (turn < max_turn_rad)
+    if rotation_rad is not None:
+        rest &= np.nan_to_num(rotation_rad, nan=np.inf) < max_rotation_rad
+    return rest
 
 
 @dataclass

@@ -32,11 +32,13 @@ class CalibrationResult:
         return np.sqrt(np.diag(self.covariance))
 
     @classmethod
-    def build(cls, smoother, est, cov, graph, kinds, m, lin, history) -> CalibrationResult:
+    def build(cls, smoother, est, cov, graph, kinds, m, lin, history,
+              rb_cov=None) -> CalibrationResult:
         c = est.atVector(fx.C_KEY)
         sig = np.sqrt(np.diag(cov))
         rb = (est.atConstantBias(fx.RB_KEY).vector().tolist() if est.exists(fx.RB_KEY)
               else None)
+        rb_sigma = None if rb_cov is None else np.sqrt(np.diag(rb_cov)).tolist()
         prior = smoother.prior
         drift = lin.drift
         kf_dt = smoother.cfg.keyframe_dt_s
@@ -83,20 +85,66 @@ class CalibrationResult:
                 "chunk_keyframes": cfg.chunk_keyframes, "isam2_chunks": len(smoother.partials),
                 "final_solver": cfg.final_solver, "outer_iterations": history,
                 "factors": len(kinds), "timings_s": dict(smoother.timings),
-                "factors_used": {"attitude": cfg.use_attitude, "velocity": cfg.use_velocity,
+                "factors_used": {"attitude": cfg.attitude_used(
+                                     "rimu_w" in m and cfg.use_increments),
+                                 "velocity": cfg.use_velocity,
                                  "position": cfg.use_position,
                                  "increments": cfg.use_increments,
+                                 "standstill": cfg.use_standstill,
                                  "increments_from": "reference IMU" if "rimu_w" in m
                                  else "reference attitude and velocity"},
             },
             "reference_imu_bias": {
-                "estimate": rb, "order": "accel x, y, z (m/s^2), gyro x, y, z (rad/s)",
+                "estimate": rb, "sigma": rb_sigma,
+                "order": "accel x, y, z (m/s^2), gyro x, y, z (rad/s)",
                 "note": "estimated only when the log has reference IMU increments"},
+            "standstill": _standstill_report(smoother, est),
             "covariance": cov[:fx.CAL_DIM, :fx.CAL_DIM].tolist(),
             "covariance_order": list(fx.CAL_NAMES),
         }
         return cls(coeffs, c, cov[:fx.CAL_DIM, :fx.CAL_DIM], prior.sigma, smoother.kf.time_s,
                    drift, smoother.partials, report)
+
+
+#: A stretch at rest whose whitened residuals exceed this chi2 per dimension did not stand
+#: as still as the standstill model assumes (sway or a slow lean beyond the jitter).
+STANDSTILL_CHI2_LIMIT = 3.0
+
+
+def _standstill_report(smoother, est) -> dict:
+    """The stretches at rest the smoother found (keyframes sharing an anchor pose), each
+    with the chi2 per dimension of its standstill factors at the estimate."""
+    cfg = smoother.cfg
+    runs: dict[int, list[int]] = {}
+    for k, r in smoother._run_of.items():
+        runs.setdefault(r, []).append(k)
+    kf = smoother.kf
+    t = kf.time_s
+    refk = smoother._static(kf, 0, kf.index.size - 1)["ref"] if runs else None
+    stretches = []
+    for r, ks in sorted(runs.items()):
+        chi2 = 0.0
+        for k in ks:
+            # the factors of the graph, evaluated again at the estimate
+            pose = fx.standstill_pose_factor(k, r, refk.rot_eb[k].T @ refk.c_en[k],
+                                             cfg.standstill_yaw_jitter_rad,
+                                             cfg.standstill_tilt_jitter_rad,
+                                             cfg.standstill_position_jitter_m)
+            vel = fx.standstill_velocity_factor(k, cfg.standstill_velocity_sigma_m_s)
+            chi2 += 2.0 * (pose.error(est) + vel.error(est))
+        stretches.append({"start_s": float(t[min(ks)]), "end_s": float(t[max(ks)]),
+                          "keyframes": len(ks), "chi2_per_dim": chi2 / (9 * len(ks))})
+    bad = [s for s in stretches if s["chi2_per_dim"] > STANDSTILL_CHI2_LIMIT]
+    return {"used": cfg.use_standstill, "keyframes": len(smoother._run_of),
+            "stretches": len(stretches),
+            "seconds": float(sum(s["end_s"] - s["start_s"] for s in stretches)),
+            "stretches_s": [[s["start_s"], s["end_s"]] for s in stretches],
+            "stretch_detail": stretches,
+            "chi2_limit": STANDSTILL_CHI2_LIMIT,
+            "inconsistent_stretches": [[s["start_s"], s["end_s"]] for s in bad],
+            "note": "keyframes at rest share one pose up to a white jitter and have zero "
+                    "velocity (SmootherConfig.standstill_*); an inconsistent stretch moved "
+                    "more than that: rerun with --no-standstill or a larger jitter"}
 
 
 def _residuals(graph, est, kinds) -> dict:

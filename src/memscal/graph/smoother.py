@@ -135,6 +135,7 @@ class Smoother:
         self._chunk_lins: list[tuple[int, int, _Lin]] = []
         self._kf_all: problem.Keyframes | None = None
         self._chunks_done = 0
+        self._run_of: dict[int, int] = {}   # keyframe at rest -> first keyframe of its stretch
 
     # ----------------------------------------------------------------------------- data
     def reserve(self, mems: int = 0, reference: int = 0, reference_imu: int = 0) -> None:
@@ -201,8 +202,17 @@ class Smoother:
         off = max(a[0] - 1, 0)
         span = (mems.time_s[b] - mems.time_s[a])[:, None]
         rate_b = (th[b - off] - th[a - off]) / np.maximum(span, 1e-9) - we_kf
-        out = {"s0": s0, "s1": s1, "dt": dt, "rel": rel, "times": times,
-               "ref": problem.reference_at_keyframes(ref, meta, times, self.cfg, rate_b)}
+        cfg = self.cfg
+        rest = np.zeros(times.size, bool)
+        if cfg.use_standstill:
+            rimu = self._rimu.get()
+            turned = (None if rimu is None else problem.rotation_in_window(
+                rimu, ref, meta, times, cfg.standstill_margin_s))
+            rest = problem.at_rest(ref, times, cfg.standstill_speed_m_s,
+                                   cfg.standstill_margin_s, cfg.standstill_max_turn_rad,
+                                   turned, cfg.standstill_max_rotation_rad)
+        out = {"s0": s0, "s1": s1, "dt": dt, "rel": rel, "times": times, "rest": rest,
+               "ref": problem.reference_at_keyframes(ref, meta, times, cfg, rate_b)}
         self._static_cache[key] = out
         return out
 
@@ -295,6 +305,7 @@ class Smoother:
         n_kf = hi - lo + 1
         start = 0 if first else 1        # keyframe lo already exists unless first
         has_rimu = "rimu_w" in m
+        use_att = cfg.attitude_used(has_rimu and cfg.use_increments)
         gm_ref = cfg.reference_error_model == "gauss_markov" and (has_rimu or
                                                                   cfg.use_increments)
         tau_att, tau_vel, tau_pos = (cfg.reference_att_tau_s, cfg.reference_vel_tau_s,
@@ -311,13 +322,14 @@ class Smoother:
             f_att = 1.0 if gm_ref else max(1.0, tau_att / kdt)
             f_pos = 1.0 if gm_ref else max(1.0, tau_pos / kdt)
             f_vel = 1.0 if gm_ref else max(1.0, tau_vel / kdt)
-            if cfg.use_attitude or cfg.use_position:
-                att = refk.att_cov_b[j] * f_att if cfg.use_attitude else np.eye(3) * 1e4
+            if use_att or cfg.use_position:
+                att = refk.att_cov_b[j] * f_att if use_att else np.eye(3) * 1e4
                 pos = refk.pos_cov_b[j] * f_pos if cfg.use_position else np.eye(3) * 1e12
                 add(fx.pose_prior(k, refk.rot_eb[j], refk.pos_e[j], att, pos), "reference_pose")
             if cfg.use_velocity:
                 add(fx.velocity_prior(k, refk.vel_e[j], refk.vel_cov_e[j] * f_vel),
                     "reference_velocity")
+        self._standstill(lo, start, n_kf, m, values, first, init is not None, add)
         if gm_ref:
             def xhat(j):
                 if init is not None and init.exists(fx.X(lo + j)):
@@ -333,13 +345,13 @@ class Smoother:
                 fa, fp, fv = (2.0 * cfg.reference_att_floor_rad**2,
                               2.0 * cfg.reference_pos_floor_m**2,
                               2.0 * cfg.reference_vel_floor_m_s**2)
-                if cfg.use_attitude or cfg.use_position:
+                if use_att or cfg.use_position:
                     add(fx.reference_pose_gm_factor(
                         k, xhat(j), xhat(j + 1), refk.rot_eb[j], refk.pos_e[j],
                         refk.rot_eb[j + 1], refk.pos_e[j + 1], pa, pp,
                         (1.0 - pa**2) * refk.att_cov_e[j + 1] + np.eye(3) * fa,
                         (1.0 - pp**2) * refk.pos_cov_e[j + 1] + np.eye(3) * fp,
-                        cfg.use_attitude, cfg.use_position), "reference_pose")
+                        use_att, cfg.use_position), "reference_pose")
                 if cfg.use_velocity:
                     add(fx.reference_velocity_gm_factor(
                         k, refk.vel_e[j], refk.vel_e[j + 1], pv,
@@ -377,21 +389,22 @@ class Smoother:
                                            np.maximum(q, 1e-15), up, u, d_all[k - 1],
                                            d_all[k]), "drift")
             u_prev = u
-            if not kf.valid[k]:
-                continue
             dt = m["dt"][j]
-            add(fx.imu_factor(k, m["w_sub"][j], m["a_sub"][j], m["dt_sub"][j],
-                              refk.gravity_e[j], pr.gyro_noise, pr.accel_noise,
-                              pr.integration_sigma), "imu")
+            if kf.valid[k]:
+                add(fx.imu_factor(k, m["w_sub"][j], m["a_sub"][j], m["dt_sub"][j],
+                                  refk.gravity_e[j], pr.gyro_noise, pr.accel_noise,
+                                  pr.integration_sigma), "imu")
             if not cfg.use_increments:
                 continue
             if has_rimu:
+                # also across a gap in the MEMS data: without the reference attitude it is
+                # what carries the rotation from keyframe k to k+1 there
                 add(fx.reference_imu_factor(k, m["rimu_w"][j], m["rimu_a"][j],
                                             m["rimu_dt"][j], refk.gravity_e[j],
                                             cfg.reference_gyro_noise_rad_sqrt_s,
                                             cfg.reference_accel_noise_m_s_sqrt_s,
                                             pr.integration_sigma), "increments")
-            elif not gm_ref:
+            elif not gm_ref and kf.valid[k]:
                 # derived from the reference attitude and velocity: relative error of a
                 # Gauss-Markov error with correlation time tau over dt (the covariances
                 # at hand are inflated by tau / keyframe_dt)
@@ -407,6 +420,34 @@ class Smoother:
                                               + np.eye(3) * 1e-10),
                     "increments")
         return graph, values, kinds, u_prev
+
+    def _standstill(self, lo: int, start: int, n_kf: int, m: dict, values: gtsam.Values,
+                    first: bool, rebuilt: bool, add) -> None:
+        """Standstill factors of keyframes lo+start .. lo+n_kf-1 at rest (m['rest']): one
+        anchor pose S per stretch (its first keyframe names it), zero velocity. ``rebuilt``:
+        the values come from an earlier graph, whose anchors this one may not have."""
+        cfg, refk = self.cfg, m["ref"]
+        if first:
+            self._run_of = {}
+        for j in range(start, n_kf):
+            k = lo + j
+            if not m["rest"][j]:
+                continue
+            run = self._run_of.get(k - 1, k)
+            self._run_of[k] = run
+            if run == k and not values.exists(fx.S(k)):
+                values.insert(fx.S(k), gtsam.Pose3(gtsam.Rot3(refk.rot_eb[j]), refk.pos_e[j]))
+            c_bn = refk.rot_eb[j].T @ refk.c_en[j]
+            add(fx.standstill_pose_factor(k, run, c_bn, cfg.standstill_yaw_jitter_rad,
+                                          cfg.standstill_tilt_jitter_rad,
+                                          cfg.standstill_position_jitter_m), "standstill")
+            add(fx.standstill_velocity_factor(k, cfg.standstill_velocity_sigma_m_s),
+                "standstill")
+        if rebuilt:
+            used = {fx.S(r) for r in self._run_of.values()}
+            for key in list(values.keys()):
+                if gtsam.Symbol(key).chr() == ord("s") and key not in used:
+                    values.erase(key)   # would be left unconstrained
 
     # --------------------------------------------------------------------------- solving
     def step(self, final: bool = False) -> PartialEstimate | None:
@@ -479,7 +520,7 @@ class Smoother:
         return graph, values, kinds, m
 
     def _solve(self, graph, values):
-        """Optimize; returns (estimate, function giving the covariance of C)."""
+        """Optimize; returns (estimate, function giving a variable's marginal covariance)."""
         if self.cfg.final_solver == "isam2":
             p = gtsam.ISAM2Params()
             p.setFactorization("QR")
@@ -487,7 +528,7 @@ class Smoother:
             isam.update(graph, values)
             for _ in range(3):
                 isam.update()
-            return isam.calculateEstimate(), lambda: isam.marginalCovariance(fx.C_KEY)
+            return isam.calculateEstimate(), isam.marginalCovariance
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(50)
         params.setRelativeErrorTol(1e-10)
@@ -496,12 +537,15 @@ class Smoother:
         params.setLinearSolverType("MULTIFRONTAL_QR")
         est = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
 
-        def covariance():
-            p = gtsam.ISAM2Params()
-            p.setFactorization("QR")
-            isam = gtsam.ISAM2(p)
-            isam.update(graph, est)
-            return isam.marginalCovariance(fx.C_KEY)
+        solved: list = []
+
+        def covariance(key):
+            if not solved:
+                p = gtsam.ISAM2Params()
+                p.setFactorization("QR")
+                solved.append(gtsam.ISAM2(p))
+                solved[0].update(graph, est)
+            return solved[0].marginalCovariance(key)
 
         return est, covariance
 
@@ -571,9 +615,10 @@ class Smoother:
             c_lin = c
             if moved < self.cfg.convergence_sigma:
                 break
-        cov = cov_of()
+        cov = cov_of(fx.C_KEY)
+        rb_cov = cov_of(fx.RB_KEY) if est.exists(fx.RB_KEY) else None
         self.timings["final"] = time.perf_counter() - t0
-        return CalibrationResult.build(self, est, cov, graph, kinds, m, lin, history)
+        return CalibrationResult.build(self, est, cov, graph, kinds, m, lin, history, rb_cov)
 
 
 def calibrate(log: CalibrationLog, config: SmootherConfig | None = None,
@@ -620,4 +665,4 @@ def solve_batch_lm(log: CalibrationLog, config: SmootherConfig | None = None,
         est, cov_of = cal._solve(graph, values)
     finally:
         cfg.final_solver = saved
-    return est.atVector(fx.C_KEY), cov_of()
+    return est.atVector(fx.C_KEY), cov_of(fx.C_KEY)

@@ -36,7 +36,7 @@ RECYCLE_RSS_BYTES = 800 << 20
 #: Job options that map onto SmootherConfig fields, with their types.
 SMOOTHER_OPTIONS = {"keyframe_dt_s": float, "chunk_keyframes": int, "use_increments": bool,
                     "use_attitude": bool, "use_velocity": bool, "use_position": bool,
-                    "final_solver": str}
+                    "use_standstill": bool, "final_solver": str}
 
 
 def smoother_config(options: dict):
