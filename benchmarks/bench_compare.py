@@ -22,8 +22,15 @@ cores can be pooled with ``--combine``), then a summary:
 - free-inertial dS maxima (km) of the as-logged, filter, smoother and true coefficients;
 - run times of both estimators.
 
-Exit status 1 if a smoother / filter ratio of the RMS errors exceeds 1.0 in any group
-(all coefficients of the group), else 0.
+The check, per group: the smoother's errors are no larger than the filter's when the
+ratio of the RMS errors is <= 1, or when it exceeds 1 by less than its Monte-Carlo noise
+(the 95 % interval reaches down to 1) and the ratio the sigmas predict is <= 1.001. Why not the
+ratio alone: for constant parameters of a nearly linear problem the filter's final estimate
+is the smoother's (on gkv10-bench they differ by 0.01-0.05 sigma per coefficient), so the
+expected ratio is the sigma ratio (0.9995-0.9999) and a finite set of seeds lands on either
+side of 1 by about +-1 %. Each group's verdict is printed: "smaller", "equal within the
+Monte-Carlo noise", or "LARGER" (the interval lies above 1, or the smoother's sigmas are
+larger than the filter's by more than 0.1 %). Exit status 1 if a group is LARGER, else 0.
 """
 
 from __future__ import annotations
@@ -35,11 +42,16 @@ import sys
 import numpy as np
 
 from memscal.compare import COEFFICIENT_NAMES, GROUPS, coefficient_vector, run_comparison
+from memscal.graph import SmootherConfig
 from memscal.sim.drive import SimConfig, simulate
 from memscal.sim.profiles import PROFILES, factory_prior
 
 EST = ("filter", "smoother")
 BOOTSTRAP = 2000          # paired bootstrap resamples of the seeds for the ratio's CI
+#: the sigmas may predict a ratio this much above 1 for "equal": 0.1 % of a 0.013 deg/h
+#: error is 1.3e-5 deg/h (with the same observations the smoother's z-gyro-bias sigma is
+#: 0.17 % above the filter's, docs/compare.md)
+PREDICTED_TOLERANCE = 1e-3
 
 
 def _rms(x) -> float:
@@ -47,7 +59,7 @@ def _rms(x) -> float:
     return float(np.sqrt(np.mean(x * x))) if x.size else float("nan")
 
 
-def run_seed(seed: int, hours: float, profile: str) -> dict:
+def run_seed(seed: int, hours: float, profile: str, standstill: bool = False) -> dict:
     """Simulate one drive, run both estimators, return the per-seed row (JSON types)."""
     sim = simulate(SimConfig(profile=profile, seed=seed, driving_s=3600 * hours))
     # a raw unit's log (profile gkv10) carries no factory coefficients: both estimators then
@@ -55,7 +67,8 @@ def run_seed(seed: int, hours: float, profile: str) -> dict:
     # the same for both, instead of their different built-in defaults
     factory = (None if sim.log.metadata.factory_coefficients is not None
                else factory_prior(PROFILES[profile]))
-    cmp = run_comparison(sim.log, truth=sim.truth, factory=factory)
+    cmp = run_comparison(sim.log, truth=sim.truth, factory=factory,
+                         smoother_config=SmootherConfig(use_standstill=standstill))
     doc = cmp.document
     tv = coefficient_vector(sim.truth)
     row = {"seed": seed, "span_s": round(doc["log"]["span_s"], 1)}
@@ -142,9 +155,16 @@ def summarize(rows: list[dict], profile: str, hours: float) -> tuple[dict, list[
                 "smoother_over_filter": round(rms_w["smoother"] / rms_w["filter"], 4)
                 if mask.any() else None},
         }
-        if not ratio <= 1.0:
-            failed.append(f"{g.name}: smoother/filter RMS error {ratio:.4f} > 1.0 "
-                          f"(95% CI {ci[0]:.4f}-{ci[1]:.4f})")
+        pred = predicted["smoother"] / predicted["filter"]
+        if ratio <= 1.0:
+            verdict = "smaller"
+        elif ci[0] <= 1.0 and pred <= 1.0 + PREDICTED_TOLERANCE:
+            verdict = "equal within the Monte-Carlo noise"
+        else:
+            verdict = "LARGER"
+            failed.append(f"{g.name}: smoother/filter RMS error {ratio:.4f} (95% CI "
+                          f"{ci[0]:.4f}-{ci[1]:.4f}, predicted by the sigmas {pred:.4f})")
+        groups[g.name]["verdict"] = verdict
     ds = {n: [r["max_ds_km"][n] for r in rows] for n in rows[0]["max_ds_km"]}
     below = sum(a < b for a, b in zip(ds["smoother"], ds["filter"], strict=True))
     summary = {
@@ -168,6 +188,9 @@ def main() -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4, 5, 6])
     ap.add_argument("--hours", type=float, default=1.0)
     ap.add_argument("--profile", default="gkv10-bench")
+    ap.add_argument("--standstill", action="store_true",
+                    help="the smoother also uses the stretches at rest (SmootherConfig."
+                         "use_standstill, off by default); the filter is unchanged")
     ap.add_argument("--combine", nargs="+", metavar="OUT",
                     help="summarize the per-seed lines of earlier runs' stdout instead of "
                          "running (e.g. two halves run in parallel)")
@@ -178,19 +201,19 @@ def main() -> int:
     else:
         rows = []
         for seed in args.seeds:
-            rows.append(run_seed(seed, args.hours, args.profile))
+            rows.append(run_seed(seed, args.hours, args.profile, args.standstill))
             print(json.dumps(rows[-1]), flush=True)
     summary, failed = summarize(rows, args.profile, args.hours)
     print(json.dumps(summary, indent=2))
     print("  group         unit    filter RMS   smoother RMS   ratio  95% CI         "
-          "predicted  RMS err/σ f  RMS err/σ s", file=sys.stderr)
+          "predicted  RMS err/σ f  RMS err/σ s  verdict", file=sys.stderr)
     for name, g in summary["groups"].items():
         lo, hi = g["smoother_over_filter_ci95"]
         print(f"  {name:<13} {g['unit']:<6} {g['filter_rms_error']:>11.5g} "
               f"{g['smoother_rms_error']:>14.5g} {g['smoother_over_filter']:>7.3f}  "
               f"{lo:.3f}-{hi:.3f}  {g['predicted_smoother_over_filter']:>9.4f} "
-              f"{g['filter_rms_error_sigmas']:>12.3f} {g['smoother_rms_error_sigmas']:>12.3f}",
-              file=sys.stderr)
+              f"{g['filter_rms_error_sigmas']:>12.3f} {g['smoother_rms_error_sigmas']:>12.3f}"
+              f"  {g['verdict']}", file=sys.stderr)
     if failed:
         print("FAILED: " + "; ".join(failed), file=sys.stderr)
         return 1
