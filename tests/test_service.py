@@ -447,3 +447,26 @@ def test_recycled_workers_take_no_next_job(tmp_path):
         assert len(set(svc.worker_pids())) == 3
     finally:
         svc.stop()
+
+
+def test_submit_options_map_onto_the_smoother_configuration():
+    """`memscal submit` flags become job options that the worker turns into SmootherConfig
+    fields (no service needed: the mapping alone)."""
+    from memscal.cli.client_cmd import _options
+    from memscal.cli.main import build_parser
+    from memscal.errors import MemscalError
+    from memscal.service.worker import smoother_config
+
+    def opts(*flags):
+        return _options(build_parser().parse_args(["submit", "log.mcap", "--unit", "SN1",
+                                                    *flags]))
+
+    assert opts() == {}
+    assert smoother_config(opts()).use_attitude is None          # automatic
+    cfg = smoother_config(opts("--attitude", "--standstill", "--no-velocity",
+                               "--keyframe-dt", "0.5"))
+    assert (cfg.use_attitude, cfg.use_standstill, cfg.use_velocity, cfg.keyframe_dt_s) == \
+        (True, True, False, 0.5)
+    assert smoother_config(opts("--no-attitude")).use_attitude is False
+    with pytest.raises(MemscalError, match="exclude each other"):
+        opts("--attitude", "--no-attitude")

@@ -53,6 +53,9 @@ def register(sub) -> None:
     for name in ("increments", "attitude", "velocity", "position"):
         p.add_argument(f"--no-{name}", action="store_true",
                        help=f"leave out the reference {name} factors")
+    p.add_argument("--attitude", action="store_true",
+                   help="use the reference attitude also with reference IMU increments "
+                        "(see memscal calibrate --help)")
     p.add_argument("--standstill", action="store_true",
                    help="use the stretches at rest (shared heading, zero velocity; see "
                         "memscal calibrate --help)")
@@ -117,6 +120,10 @@ def _options(args) -> dict:
     for name in ("increments", "attitude", "velocity", "position"):
         if getattr(args, f"no_{name}"):
             opts[f"use_{name}"] = False
+    if args.attitude:
+        if args.no_attitude:
+            raise MemscalError("--attitude and --no-attitude exclude each other")
+        opts["use_attitude"] = True
     if args.standstill:
         opts["use_standstill"] = True
     if args.factory:
