@@ -52,6 +52,36 @@ def test_preintegrated_deltas_match_the_true_trajectory():
     assert np.abs(vel).max() < 1e-5
 
 
+def test_reference_imu_intervals_hold_what_the_mems_ones_hold():
+    """With an ideal MEMS unit, the reference IMU's preintegrated deltas of every keyframe
+    interval equal the MEMS ones up to the reference IMU's own noise and bias (0.002
+    deg/sqrt(h), 0.005 m/s/sqrt(h), 0.01 deg/h, 0.02 mg: ~6e-7 rad and ~3e-4 m/s per 1 s).
+    The first interval, whose keyframe sits on the first reference IMU sample, once lost
+    that sample: 10 ms of specific force, 0.098 m/s."""
+    import gtsam
+
+    sim = cached_simulation("ideal", 3, 600.0, (0.0, 0.0, 0.0), 120.0)
+    log = sim.log
+    assert log.reference_imu.time_s[0] == pytest.approx(0.01)
+    cal = Smoother(log.metadata, SmootherConfig())
+    cal.add(log.mems, log.reference, log.reference_imu)
+    kf = cal._keyframes(final=True)
+    assert kf.time_s[0] == pytest.approx(0.01)
+    m = cal._measurements(kf, 0, kf.index.size - 1, cal.lin)
+    g = m["ref"].gravity_e
+    rot, vel = [], []
+    for k in range(kf.index.size - 1):
+        ref = fx.imu_factor(k, m["rimu_w"][k], m["rimu_a"][k], m["rimu_dt"][k], g[k], 1e-6,
+                            1e-5, 1e-8).preintegratedMeasurements()
+        mems = fx.imu_factor(k, m["w_sub"][k], m["a_sub"][k], m["dt_sub"][k], g[k], 1e-6,
+                             1e-5, 1e-8).preintegratedMeasurements()
+        rot.append(gtsam.Rot3.Logmap(gtsam.Rot3(ref.deltaRij().matrix().T
+                                                @ mems.deltaRij().matrix())))
+        vel.append(mems.deltaVij() - ref.deltaVij())
+    assert np.abs(rot).max() < 5e-6                        # rad per interval
+    assert np.abs(vel).max() < 2e-3                        # m/s per interval
+
+
 def test_estimates_are_within_3_sigma_of_truth(short_drive, short_result):
     cmp = compare_with_truth(short_result, short_drive.truth)
     assert cmp["within_3_sigma"] >= 23                    # of 24

@@ -258,8 +258,11 @@ def reference_imu_for_mems(ref_imu: ImuSamples, ref: ReferenceNav, meta: LogMeta
     (n, 3), sample lengths (n,), and the sample index of each keyframe (sample 0 is only the
     coning 'previous sample')."""
     t_all = ref_imu.time_s
+    # the sample at (or just after) each keyframe instant; its own increment ends there.
+    # (Clipping this to >= 1 dropped the first interval's first sample when keyframe 0 sat
+    # on the first reference IMU sample: 10 ms, g * 0.01 s = 0.098 m/s of velocity.)
     idx_all = np.searchsorted(t_all, kf_time_s - 1e-6, side="left")
-    idx_all = np.clip(idx_all, 1, t_all.size - 1)
+    idx_all = np.clip(idx_all, 0, t_all.size - 1)
     a, b = int(idx_all[0]) - 1, int(idx_all[-1]) + 1
     sl = slice(max(a, 0), b)
     t = t_all[sl]

@@ -161,6 +161,9 @@ class Smoother:
             # between samples 10 ms apart errs by ~ dt^2/8 |domega/dt| (4e-6 rad in a turn),
             # as large as the reference's own error change over one second
             t_first = max(mems.time_s[0], ref.time_s[0])
+            rimu = self._rimu.get()
+            if rimu is not None and self.cfg.use_increments:
+                t_first = max(t_first, rimu.time_s[0])    # its first increment ends there
             j = min(int(np.searchsorted(ref.time_s, t_first - 1e-9)), len(ref) - 1)
             self._t0 = float(ref.time_s[j])
         t_end = min(mems.time_s[-1], ref.time_s[-1])
