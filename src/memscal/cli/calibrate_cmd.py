@@ -153,7 +153,7 @@ def _print_summary(result, truth, elapsed, args) -> None:
         print(f"standstill: {ss['stretches']} stretches at rest, {ss['seconds']:.0f} s")
         for a, b in ss["inconsistent_stretches"]:
             print(f"warning: the car moved while at rest from {a:.1f} s to {b:.1f} s (chi2 "
-                  f"per dimension > {ss['chi2_limit']:g}); consider --no-standstill")
+                  f"per dimension > {ss['chi2_limit']:g}); calibrate again without --standstill")
     if truth is not None:
         cmp = result.coefficients.report["truth_comparison"]
         print(f"against truth: {cmp['within_3_sigma']}/{cmp['coefficients']} within 3 sigma, "

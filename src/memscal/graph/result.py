@@ -98,7 +98,7 @@ class CalibrationResult:
                 "estimate": rb, "sigma": rb_sigma,
                 "order": "accel x, y, z (m/s^2), gyro x, y, z (rad/s)",
                 "note": "estimated only when the log has reference IMU increments"},
-            "standstill": _standstill_report(smoother, est),
+            "standstill": _standstill_report(smoother, graph, est),
             "covariance": cov[:fx.CAL_DIM, :fx.CAL_DIM].tolist(),
             "covariance_order": list(fx.CAL_NAMES),
         }
@@ -111,29 +111,21 @@ class CalibrationResult:
 STANDSTILL_CHI2_LIMIT = 3.0
 
 
-def _standstill_report(smoother, est) -> dict:
+def _standstill_report(smoother, graph, est) -> dict:
     """The stretches at rest the smoother found (keyframes sharing an anchor pose), each
-    with the chi2 per dimension of its standstill factors at the estimate."""
+    with the chi2 per dimension of its standstill factors (in ``graph``) at the estimate."""
     cfg = smoother.cfg
-    runs: dict[int, list[int]] = {}
-    for k, r in smoother._run_of.items():
-        runs.setdefault(r, []).append(k)
-    kf = smoother.kf
-    t = kf.time_s
-    refk = smoother._static(kf, 0, kf.index.size - 1)["ref"] if runs else None
+    t = smoother.kf.time_s
+    members: dict[int, list[int]] = {}
+    for k, run in smoother._run_of.items():
+        members.setdefault(run, []).append(k)
     stretches = []
-    for r, ks in sorted(runs.items()):
-        chi2 = 0.0
-        for k in ks:
-            # the factors of the graph, evaluated again at the estimate
-            pose = fx.standstill_pose_factor(k, r, refk.rot_eb[k].T @ refk.c_en[k],
-                                             cfg.standstill_yaw_jitter_rad,
-                                             cfg.standstill_tilt_jitter_rad,
-                                             cfg.standstill_position_jitter_m)
-            vel = fx.standstill_velocity_factor(k, cfg.standstill_velocity_sigma_m_s)
-            chi2 += 2.0 * (pose.error(est) + vel.error(est))
+    for run, idx in sorted(smoother._standstill_factors.items()):
+        ks = members[run]
+        chi2 = sum(2.0 * graph.at(i).error(est) for i in idx)
+        dim = sum(graph.at(i).dim() for i in idx)
         stretches.append({"start_s": float(t[min(ks)]), "end_s": float(t[max(ks)]),
-                          "keyframes": len(ks), "chi2_per_dim": chi2 / (9 * len(ks))})
+                          "keyframes": len(ks), "chi2_per_dim": chi2 / dim})
     bad = [s for s in stretches if s["chi2_per_dim"] > STANDSTILL_CHI2_LIMIT]
     return {"used": cfg.use_standstill, "keyframes": len(smoother._run_of),
             "stretches": len(stretches),
@@ -144,7 +136,7 @@ def _standstill_report(smoother, est) -> dict:
             "inconsistent_stretches": [[s["start_s"], s["end_s"]] for s in bad],
             "note": "keyframes at rest share one pose up to a white jitter and have zero "
                     "velocity (SmootherConfig.standstill_*); an inconsistent stretch moved "
-                    "more than that: rerun with --no-standstill or a larger jitter"}
+                    "more than that: calibrate again without --standstill"}
 
 
 def _residuals(graph, est, kinds) -> dict:

@@ -136,6 +136,7 @@ class Smoother:
         self._kf_all: problem.Keyframes | None = None
         self._chunks_done = 0
         self._run_of: dict[int, int] = {}   # keyframe at rest -> first keyframe of its stretch
+        self._standstill_factors: dict[int, list[int]] = {}  # stretch -> indices in the graph
 
     # ----------------------------------------------------------------------------- data
     def reserve(self, mems: int = 0, reference: int = 0, reference_imu: int = 0) -> None:
@@ -298,9 +299,10 @@ class Smoother:
         values = gtsam.Values() if init is None else gtsam.Values(init)
         kinds: list[str] = []
 
-        def add(f, kind):
+        def add(f, kind) -> int:
             graph.add(f)
             kinds.append(kind)
+            return len(kinds) - 1            # the factor's index in this graph
 
         ld = lin.as_dict()
         ld_prev = ld if lin_prev is None else lin_prev.as_dict()
@@ -428,10 +430,13 @@ class Smoother:
                     first: bool, rebuilt: bool, add) -> None:
         """Standstill factors of keyframes lo+start .. lo+n_kf-1 at rest (m['rest']): one
         anchor pose S per stretch (its first keyframe names it), zero velocity. ``rebuilt``:
-        the values come from an earlier graph, whose anchors this one may not have."""
+        the values come from an earlier graph, whose anchors this one may not have. Records
+        each stretch's factor indices in this graph (the report's chi2 per stretch)."""
         cfg, refk = self.cfg, m["ref"]
         if first:
-            self._run_of = {}
+            self._run_of, self._standstill_factors = {}, {}
+        if not cfg.use_standstill:
+            return
         for j in range(start, n_kf):
             k = lo + j
             if not m["rest"][j]:
@@ -441,11 +446,12 @@ class Smoother:
             if run == k and not values.exists(fx.S(k)):
                 values.insert(fx.S(k), gtsam.Pose3(gtsam.Rot3(refk.rot_eb[j]), refk.pos_e[j]))
             c_bn = refk.rot_eb[j].T @ refk.c_en[j]
-            add(fx.standstill_pose_factor(k, run, c_bn, cfg.standstill_yaw_jitter_rad,
-                                          cfg.standstill_tilt_jitter_rad,
-                                          cfg.standstill_position_jitter_m), "standstill")
-            add(fx.standstill_velocity_factor(k, cfg.standstill_velocity_sigma_m_s),
-                "standstill")
+            self._standstill_factors.setdefault(run, []).extend([
+                add(fx.standstill_pose_factor(k, run, c_bn, cfg.standstill_yaw_jitter_rad,
+                                              cfg.standstill_tilt_jitter_rad,
+                                              cfg.standstill_position_jitter_m), "standstill"),
+                add(fx.standstill_velocity_factor(k, cfg.standstill_velocity_sigma_m_s),
+                    "standstill")])
         if rebuilt:
             used = {fx.S(r) for r in self._run_of.values()}
             for key in list(values.keys()):
