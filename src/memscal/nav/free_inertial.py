@@ -19,7 +19,7 @@ import numpy as np
 from memscal.coefficients import CoefficientSet
 from memscal.errors import MemscalError
 from memscal.io.records import CalibrationLog
-from memscal.nav import error_model, metrics, strapdown, transform
+from memscal.nav import earth, error_model, increments, metrics, strapdown, transform
 from memscal.nav.interpolate import interpolate_reference
 
 
@@ -94,8 +94,8 @@ def free_inertial(log: CalibrationLog, coefficients: CoefficientSet | None = Non
     lat, lon, h = transform.ned_offset_to_geodetic(r["lat_rad"], r["lon_rad"], r["height_m"],
                                                    lever_n)
     init = strapdown.NavState(float(sel.time_s[0]), float(lat[0]), float(lon[0]), float(h[0]),
-                              r["vel_ned_m_s"][0], transform.quat_mult(r["quat_bn"][0],
-                                                                        q_mount))
+                              _sensor_velocity(sel, r, meta, nominal_dt),
+                              transform.quat_mult(r["quat_bn"][0], q_mount))
     sol = strapdown.integrate(init, sel.time_s, sel.dtheta_rad, sel.dvel_m_s,
                               vertical=vertical, aid_height_m=h,
                               aid_vel_down_m_s=r["vel_ned_m_s"][:, 2])
@@ -106,3 +106,22 @@ def free_inertial(log: CalibrationLog, coefficients: CoefficientSet | None = Non
                                                                        meta.lever_arm_m))
     ds = metrics.circular_error_m(lat_r, lon_r, r["lat_rad"], r["lon_rad"], r["height_m"])
     return FreeInertialResult(float(sel.time_s[0]), sel.time_s, ds, sol)
+
+
+def _sensor_velocity(sel, r: dict, meta, nominal_dt: float) -> np.ndarray:
+    """NED velocity of the MEMS sensor at the first sample: the reference point's plus
+    ``C_bn (omega_nb x l)``, with the body rate relative to NED from the MEMS increments
+    around that instant (0.34 rad/s at a 0.9 m arm is 0.3 m/s: starting without it in a
+    turn had the ideal unit 168 m off after 600 s)."""
+    v = np.asarray(r["vel_ned_m_s"][0], float)
+    arm = np.asarray(meta.lever_arm_m, float)
+    if not np.any(arm) or sel.time_s.size < 3:
+        return v
+    dt = float(np.median(np.diff(sel.time_s)))
+    w_mems = increments.rate_at(sel.time_s, sel.dtheta_rad, nominal_dt, sel.time_s[:1],
+                                2.0 * dt, increments.GAP_FACTOR * dt)[0]
+    c_bn = transform.quat_to_dcm(r["quat_bn"][0])                    # reference body -> NED
+    w_ib = transform.euler_to_dcm(*meta.mounting_rpy_rad) @ w_mems   # reference body axes
+    w_in = earth.angular_rate_in_ned(r["lat_rad"][0], r["height_m"][0], v)
+    w_nb = w_ib - c_bn.T @ w_in
+    return v + c_bn @ np.cross(w_nb, arm)
