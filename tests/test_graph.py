@@ -34,8 +34,9 @@ def test_preintegrated_deltas_match_the_true_trajectory():
     log = with_truth_reference(sim)
     cal = Smoother(log.metadata, SmootherConfig())
     cal.add(log.mems, log.reference, log.reference_imu)
+    cal._flush_clocks()
     kf = cal._keyframes(final=True)
-    n = kf.index.size - 1
+    n = kf.size - 1
     m = cal._measurements(kf, 0, n, cal.lin)
     ref = m["ref"]
     import gtsam
@@ -52,25 +53,19 @@ def test_preintegrated_deltas_match_the_true_trajectory():
     assert np.abs(vel).max() < 1e-5
 
 
-def test_reference_imu_intervals_hold_what_the_mems_ones_hold():
-    """With an ideal MEMS unit, the reference IMU's preintegrated deltas of every keyframe
-    interval equal the MEMS ones up to the reference IMU's own noise and bias (0.002
-    deg/sqrt(h), 0.005 m/s/sqrt(h), 0.01 deg/h, 0.02 mg: ~6e-7 rad and ~3e-4 m/s per 1 s).
-    The first interval, whose keyframe sits on the first reference IMU sample, once lost
-    that sample: 10 ms of specific force, 0.098 m/s."""
+def _interval_mismatch(log):
+    """Per keyframe interval, the rotation (rad) and velocity (m/s) between the reference
+    IMU's and the MEMS's preintegrated deltas."""
     import gtsam
 
-    sim = cached_simulation("ideal", 3, 600.0, (0.0, 0.0, 0.0), 120.0)
-    log = sim.log
-    assert log.reference_imu.time_s[0] == pytest.approx(0.01)
     cal = Smoother(log.metadata, SmootherConfig())
     cal.add(log.mems, log.reference, log.reference_imu)
+    cal._flush_clocks()
     kf = cal._keyframes(final=True)
-    assert kf.time_s[0] == pytest.approx(0.01)
-    m = cal._measurements(kf, 0, kf.index.size - 1, cal.lin)
+    m = cal._measurements(kf, 0, kf.size - 1, cal.lin)
     g = m["ref"].gravity_e
     rot, vel = [], []
-    for k in range(kf.index.size - 1):
+    for k in range(kf.size - 1):
         ref = fx.imu_factor(k, m["rimu_w"][k], m["rimu_a"][k], m["rimu_dt"][k], g[k], 1e-6,
                             1e-5, 1e-8).preintegratedMeasurements()
         mems = fx.imu_factor(k, m["w_sub"][k], m["a_sub"][k], m["dt_sub"][k], g[k], 1e-6,
@@ -78,8 +73,38 @@ def test_reference_imu_intervals_hold_what_the_mems_ones_hold():
         rot.append(gtsam.Rot3.Logmap(gtsam.Rot3(ref.deltaRij().matrix().T
                                                 @ mems.deltaRij().matrix())))
         vel.append(mems.deltaVij() - ref.deltaVij())
-    assert np.abs(rot).max() < 5e-6                        # rad per interval
-    assert np.abs(vel).max() < 2e-3                        # m/s per interval
+    return kf, np.abs(rot), np.abs(vel)
+
+
+def test_reference_imu_intervals_hold_what_the_mems_ones_hold():
+    """With an ideal MEMS unit, the reference IMU's preintegrated deltas of every keyframe
+    interval equal the MEMS ones up to the reference IMU's own noise and bias (0.002
+    deg/sqrt(h), 0.005 m/s/sqrt(h), 0.01 deg/h, 0.02 mg: ~6e-7 rad and ~3e-4 m/s per 1 s).
+    The first interval, whose keyframe sits on the first reference IMU sample, once lost
+    that sample: 10 ms of specific force, 0.098 m/s."""
+    sim = cached_simulation("ideal", 3, 600.0, (0.0, 0.0, 0.0), 120.0)
+    assert sim.log.reference_imu.time_s[0] == pytest.approx(0.01)
+    kf, rot, vel = _interval_mismatch(sim.log)
+    assert kf.time_s[0] == pytest.approx(0.01)
+    assert rot.max() < 5e-6                        # rad per interval
+    assert vel.max() < 2e-3                        # m/s per interval
+
+
+def test_reference_imu_intervals_at_a_sub_sample_phase():
+    """The MEMS on its own 100 Hz oscillator, 2.5 ms after the reference IMU's samples:
+    every interval of the reference IMU is cut at the keyframe instants (its samples split
+    by the interpolated running integral), so the two IMUs still hold the same motion: 2e-6
+    rad and 4e-4 m/s at most, the reference IMU's noise. Taking whole reference samples from
+    the keyframe on (as memscal did) shifted intervals by a sample fraction: 8e-5 rad and
+    0.098 m/s."""
+    from memscal.sim.independent import IndependentConfig, StreamTiming, simulate_independent
+
+    sim = simulate_independent(IndependentConfig(
+        profile="ideal", seed=3, driving_s=300.0, stationary_s=30.0,
+        mems=StreamTiming(100.0, phase_s=2.5e-3, rate_error_ppm=30.0)))
+    _, rot, vel = _interval_mismatch(sim.log)
+    assert rot.max() < 5e-6
+    assert vel.max() < 2e-3
 
 
 def test_estimates_are_within_3_sigma_of_truth(short_drive, short_result):

@@ -24,8 +24,8 @@ FLIP = (180.0, -7.0, 185.0)        # upside down and backwards, plus a few degre
 
 
 @functools.lru_cache(maxsize=4)
-def _sim(profile="ideal", seed=1, **kw):
-    cfg = IndependentConfig(profile=profile, seed=seed, driving_s=600.0, stationary_s=60.0,
+def _sim(profile="ideal", seed=1, driving_s=600.0, **kw):
+    cfg = IndependentConfig(profile=profile, seed=seed, driving_s=driving_s, stationary_s=60.0,
                             **dict(kw))
     return simulate_independent(cfg)
 
@@ -44,15 +44,15 @@ def test_ideal_unit_started_in_a_turn_at_a_lever_arm_navigates_within_1_m():
     """The MEMS sits 0.9 m from the reference, mounted upside down and backwards with a few
     degrees more, on its own 200 Hz oscillator (40 ppm fast, 1.3 ms out of phase); the
     free-inertial run starts in a turn. The sensor's start velocity differs from the
-    reference point's by omega x l (~0.25 m/s); without it the ideal unit drifts by ~100 m
-    in 600 s."""
+    reference point's by omega x l (~0.25 m/s); without it the ideal unit was 111 m off
+    after 540 s (0.38 m with it)."""
     res = _sim(mems=StreamTiming(200.0, phase_s=1.3e-3, rate_error_ppm=40.0),
-               mounting_rpy_deg=FLIP, lever_arm_m=ARM)
+               mounting_rpy_deg=FLIP, lever_arm_m=ARM, driving_s=660.0)
     log = with_truth_reference(res)
     t0, rate = _in_a_turn(res)
     assert rate > 0.25
-    fi = free_inertial(log, None, start_s=t0, end_s=t0 + 540.0)
-    assert fi.time_s[-1] - fi.start_s > 500.0
+    fi = free_inertial(log, None, start_s=t0, end_s=t0 + 600.0)
+    assert fi.time_s[-1] - fi.start_s == pytest.approx(600.0, abs=0.01)
     assert fi.max_ds_m < 1.0
 
 

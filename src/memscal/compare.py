@@ -44,6 +44,7 @@ from memscal import __version__
 from memscal.coefficients import CoefficientSet, SensorCoefficients, load_coefficients
 from memscal.errors import MemscalError
 from memscal.jsonfile import read_text, to_json_types, write_text_atomic
+from memscal.quality import summary_lines
 
 SCHEMA_NAME = "memscal.compare"
 SCHEMA_VERSION = 1
@@ -723,14 +724,18 @@ def run_comparison(log, *, truth: CoefficientSet | None = None,
         "smoother": {"prior_source": sres.report.get("prior_source"),
                      "observability": sres.report.get("observability"),
                      "solver": sres.report.get("solver"),
-                     "residuals": sres.report.get("residuals")},
+                     "residuals": sres.report.get("residuals"),
+                     "quality": sres.report.get("quality"),
+                     "timing": sres.report.get("timing")},
         "filter": {"prior_source": ek.get("prior_source"),
                    "reference_increments": ek.get("reference_increments"),
                    "defaults_used": ek.get("defaults_used"),
                    "update_epochs": ek.get("update_epochs"),
                    "scalar_updates": ek.get("scalar_updates"),
                    "gate_sigma": ek.get("gate_sigma"), "gating": ek.get("gating"),
-                   "run_time_s_own": ek.get("run_time_s")},
+                   "run_time_s_own": ek.get("run_time_s"),
+                   "quality": eres.report.get("quality"),
+                   "timing": eres.report.get("timing")},
         "histories": {k: e.history.downsampled(history_points).to_json()
                       for k, e in estimates.items() if e.history is not None},
     }
@@ -845,4 +850,9 @@ def format_table(doc: dict[str, Any]) -> str:
     if gating:
         out.append("filter gating (accepted / rejected scalars): " + ", ".join(
             f"{k} {v['accepted']}/{v['rejected']}" for k, v in gating.items() if v.get("used")))
+    for k in ("smoother", "filter"):
+        q = doc.get(k, {}).get("quality")
+        if q:
+            out += [f"{k} {line}" if i == 0 else line
+                    for i, line in enumerate(summary_lines(q))]
     return "\n".join(out)

@@ -6,6 +6,8 @@ correlation times, and with these sigmas where the log reports none (position an
 north, east, down; attitude roll, pitch, heading, taken as small rotations about N, E, D);
 each observation also has a white floor (rounding, interpolation, time tagging). Its own IMU
 is navigation grade (BINS-500NS class): white noise and a constant bias of these sigmas.
+The MEMS's time offset against the reference clock, beyond what the log declares, has a
+broad prior.
 
 Public names: the constants below.
 """
@@ -31,3 +33,6 @@ GYRO_ARW_RAD_SQRT_S = 0.002 * _DEG_SQRT_H
 ACCEL_VRW_M_S_SQRT_S = 0.005 * _M_S_SQRT_H
 GYRO_BIAS_SIGMA_RAD_S = 0.01 * _DEG_H
 ACCEL_BIAS_SIGMA_M_S2 = 0.02 * _MG
+#: Prior sigma of the MEMS-to-reference time offset residual (on top of the declared
+#: ``mems_time_offset_s``), s: host-stamped logs lag by up to tens of ms.
+MEMS_TIME_OFFSET_SIGMA_S = 0.01

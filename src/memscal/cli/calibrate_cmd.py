@@ -7,6 +7,7 @@ import time
 
 import numpy as np
 
+from memscal.cli.fit_lines import fit_lines
 from memscal.coefficients import load_coefficients, save_coefficients
 from memscal.graph.config import SmootherConfig
 from memscal.progress import Progress
@@ -51,6 +52,12 @@ def register(sub) -> None:
                         "0.05 m/s, no turn): their keyframes share one heading and have zero "
                         "velocity. Only for a car that stood undisturbed: a turn of 0.1 mrad "
                         "at rest moves the z-gyro bias by ~0.08 deg/h (docs/smoother.md)")
+    p.add_argument("--no-time-offset", action="store_true",
+                   help="hold the MEMS time offset at the log's declared value instead of "
+                        "estimating it on top (docs/timing.md)")
+    p.add_argument("--stamps-as-logged", action="store_true",
+                   help="use the IMU stamps as logged, not regularized against the sample "
+                        "counter (docs/timing.md)")
     p.add_argument("--solver", choices=("isam2", "lm"), default="isam2",
                    help="solver of the final relinearization passes (default isam2, QR)")
     p.add_argument("--truth", metavar="TRUTH.json",
@@ -62,10 +69,8 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    from memscal.graph import calibrate_file
     from memscal.graph.result import compare_with_truth
-    from memscal.graph.smoother import Smoother
-    from memscal.io import schemas as S
-    from memscal.io.reader import LogReader
 
     cfg = SmootherConfig(keyframe_dt_s=args.keyframe_dt, chunk_keyframes=args.chunk,
                          use_increments=not args.no_increments,
@@ -73,47 +78,20 @@ def run(args) -> int:
                                        else None),
                          use_velocity=not args.no_velocity,
                          use_position=not args.no_position,
-                         use_standstill=args.standstill, final_solver=args.solver)
+                         use_standstill=args.standstill, final_solver=args.solver,
+                         estimate_time_offset=not args.no_time_offset,
+                         regularize_stamps=not args.stamps_as_logged)
     factory = load_coefficients(args.factory) if args.factory else None
     truth = load_coefficients(args.truth) if args.truth else None
+    noise = None
+    if args.noise:
+        from memscal.noise.model import load_noise
+
+        noise = load_noise(args.noise)
     bar = Progress("calibrate", enabled=not args.quiet)
     t0 = time.perf_counter()
-    reader = LogReader(args.log)
-    chans = {c.topic: c for c in reader.channels()}
-    mems_ch = chans.get(S.TOPIC_MEMS)
-    end_s = mems_ch.last_time_s if mems_ch is not None else None
-
-    def progress(phase, frac, est):
-        bar(phase, frac)
-
-    meta = reader.metadata
-    if args.noise:
-        from memscal.noise.model import load_noise, with_noise_prior
-
-        factory, meta = with_noise_prior(factory, meta, load_noise(args.noise))
-    cal = Smoother(meta, cfg, factory, progress, expected_end_s=end_s)
-
-    def count(topic):
-        ch = chans.get(topic)
-        return (ch.samples or 0) if ch is not None else 0
-
-    cal.reserve(count(S.TOPIC_MEMS), count(S.TOPIC_REFERENCE), count(S.TOPIC_REFERENCE_IMU))
-    topics = [S.TOPIC_MEMS, S.TOPIC_REFERENCE]
-    if cfg.use_increments and S.TOPIC_REFERENCE_IMU in chans:
-        topics.append(S.TOPIC_REFERENCE_IMU)
-    since_step = 0
-    for topic, rec in reader.iter_batches(topics):
-        if topic == S.TOPIC_MEMS:
-            cal.add(mems=rec)
-            since_step += 1
-        elif topic == S.TOPIC_REFERENCE:
-            cal.add(reference=rec)
-        else:
-            cal.add(reference_imu=rec)
-        if since_step >= 20:          # ~100 s of 200 Hz data per step
-            cal.step()
-            since_step = 0
-    result = cal.finish()
+    result = calibrate_file(args.log, cfg, factory, noise=noise,
+                            progress=lambda phase, frac, est: bar(phase, frac))
     elapsed = time.perf_counter() - t0
     result.coefficients.report = dict(result.report)
     result.coefficients.report["run_time_s"] = elapsed
@@ -154,6 +132,8 @@ def _print_summary(result, truth, elapsed, args) -> None:
         for a, b in ss["inconsistent_stretches"]:
             print(f"warning: the car moved while at rest from {a:.1f} s to {b:.1f} s (chi2 "
                   f"per dimension > {ss['chi2_limit']:g}); calibrate again without --standstill")
+    for line in fit_lines(result.report):
+        print(line)
     if truth is not None:
         cmp = result.coefficients.report["truth_comparison"]
         print(f"against truth: {cmp['within_3_sigma']}/{cmp['coefficients']} within 3 sigma, "

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from memscal.cli.fit_lines import fit_lines
 from memscal.coefficients import load_coefficients, save_coefficients
 from memscal.errors import MemscalError
 
@@ -57,6 +58,12 @@ def register(sub) -> None:
     p.add_argument("--history", metavar="OUT.npz",
                    help="write the time history of estimates and sigmas (every update)")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
+    p.add_argument("--no-time-offset", action="store_true",
+                   help="hold the MEMS time offset at the log's declared value instead of "
+                        "estimating it (docs/timing.md)")
+    p.add_argument("--stamps-as-logged", action="store_true",
+                   help="use the IMU stamps as logged, not regularized against the sample "
+                        "counter (docs/timing.md)")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress output")
     p.set_defaults(func=run)
 
@@ -77,7 +84,8 @@ def run(args) -> int:
     cfg = EkfConfig(update_dt_s=args.update_dt, use_position=not args.no_position,
                     use_velocity=not args.no_velocity, use_theta=not args.no_theta,
                     use_va=not args.no_va, reference_increments=args.reference_increments,
-                    gate_sigma=args.gate)
+                    gate_sigma=args.gate, estimate_time_offset=not args.no_time_offset,
+                    regularize_stamps=not args.stamps_as_logged)
     result = run_ekf(log, cfg, factory=factory,
                      progress=Progress("ekf", enabled=not (args.quiet or args.json)))
     save_coefficients(result.coefficients, args.out)
@@ -97,6 +105,7 @@ def run(args) -> int:
         "gyro_bias_sigma_deg_h": (c.gyro.bias_sigma / _DEG_H).tolist(),
         "accel_bias_mg": (c.accel.bias / _MG).tolist(),
         "accel_bias_sigma_mg": (c.accel.bias_sigma / _MG).tolist(),
+        "quality": result.report["quality"],
     }
     if args.json:
         print(json.dumps(summary, indent=2))
@@ -123,6 +132,8 @@ def run(args) -> int:
         first = ", ".join(f"{t:.1f}" for t in v["first_rejections_s"][:5])
         print(f"  {k:<10} {v['accepted']:>8} / {v['rejected']:<6}"
               + (f" first rejected at t = {first} s" if first else ""))
+    for line in fit_lines(result.report):
+        print(line)
     print(f"coefficients: {Path(args.out)}" + (f"; history: {args.history}" if args.history
                                                 else ""))
     return 0

@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import time as _time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 from numba import njit
@@ -44,9 +44,11 @@ from numba import njit
 from memscal import reference_model as REF
 from memscal.coefficients import CoefficientSet, GaussMarkov, SensorCoefficients
 from memscal.errors import MemscalError
-from memscal.io.records import CalibrationLog
-from memscal.nav import earth, strapdown, transform
+from memscal.io.records import CalibrationLog, ImuSamples
+from memscal.nav import earth, increments, strapdown, transform
+from memscal.nav.epochs import outages, select_epochs
 from memscal.nav.interpolate import interpolate_reference
+from memscal.quality import assess, clock_warnings
 
 from . import model as M
 from .result import OBS_TYPES, EkfHistory, EkfResult
@@ -112,6 +114,12 @@ class EkfConfig:
     default_gm_tau_s: float = 600.0
     default_gyro_arw: float = 0.1 * _DEG_SQRT_H
     default_accel_vrw: float = 0.05 * _M_S_SQRT_H
+    # IMU stamps regularized against the sample counter (memscal.io.timing)
+    regularize_stamps: bool = True
+    # the MEMS-to-reference time offset (on top of the declared one) is a state with this
+    # prior sigma (s); a pass that finds it significant is repeated with it applied
+    estimate_time_offset: bool = True
+    time_offset_sigma_s: float = REF.MEMS_TIME_OFFSET_SIGMA_S
     # initial attitude uncertainty added to the reference's (mounting, alignment), rad
     initial_att_sigma_rad: float = 0.0
     # reporting
@@ -307,7 +315,8 @@ def _sequential_update(p, x, h, z, r, gate2, out_ni, out_rej):  # pragma: no cov
 class _Prepared:
     """Everything about the reference at the update epochs (vectorized before the loop)."""
 
-    bounds: np.ndarray
+    bounds: np.ndarray          # (K,) index into ``mems`` of the sample ending at epoch k
+    mems: object                # increments.SplitSamples: the MEMS split at the epochs
     t: np.ndarray
     lat: np.ndarray
     lon: np.ndarray
@@ -324,6 +333,8 @@ class _Prepared:
     dv_sf_ref: np.ndarray | None
     mode: str
     defaults: list[str]
+    du_g: np.ndarray            # (K, 3) MEMS rate change over the interval ending at k, per s
+    du_a: np.ndarray            # (K, 3) specific-force change likewise (time-offset column)
     ref_ok: np.ndarray          # (K,) reference available around the epoch (no gap)
     ref_imu_ok: np.ndarray      # (K,) reference IMU without a gap in the interval ending here
 
@@ -348,17 +359,22 @@ def _prepare(log: CalibrationLog, cfg: EkfConfig) -> _Prepared:
         t_lo = max(t_lo, float(cfg.start_s))
     if cfg.end_s is not None:
         t_hi = min(t_hi, float(cfg.end_s))
-    k0 = int(np.searchsorted(mems.time_s, t_lo, side="left"))
-    k1 = int(np.searchsorted(mems.time_s, t_hi, side="right")) - 1
-    k0 = max(k0, 1)   # sample k0-1 serves as the coning 'previous sample'
-    n_per = max(1, round(cfg.update_dt_s * rate))
-    bounds = np.arange(k0, k1 + 1, n_per)
-    if bounds.size < 2:
+    # epochs on reference samples (the same rule as the smoother's keyframes): the
+    # observations then use the reference as it is; inside an outage an epoch has none
+    ref_spacing = increments.sample_spacing(ref.time_s)
+    j0 = min(int(np.searchsorted(ref.time_s, t_lo - 1e-9)), len(ref) - 1)
+    if t_hi - ref.time_s[j0] < 2.0 * cfg.update_dt_s:
         raise MemscalError(f"fewer than two update epochs between {t_lo:.3f} s and "
                            f"{t_hi:.3f} s (update interval {cfg.update_dt_s} s)")
-    tb = mems.time_s[bounds]
+    epochs = select_epochs(ref.time_s, ref_spacing, float(ref.time_s[j0]), t_hi,
+                              cfg.update_dt_s)
+    tb = epochs.time_s
+    mems_spacing = increments.sample_spacing(mems.time_s)
+    split = increments.split_at(mems.time_s, mems.dtheta_rad, mems.dvel_m_s, dt_nom, tb,
+                                increments.GAP_FACTOR * mems_spacing)
+    bounds = split.index
     r = interpolate_reference(ref, tb)
-    ref_ok = _bracket_ok(ref.time_s, tb)
+    ref_ok = epochs.on_reference
     ref_imu_ok = np.ones(tb.size, bool)
     defaults = []
     pos_s, d1 = _sigma_at(ref.pos_sigma_m, cfg.default_ref_pos_sigma_m, ref.time_s, tb)
@@ -387,19 +403,15 @@ def _prepare(log: CalibrationLog, cfg: EkfConfig) -> _Prepared:
     quat = transform.quat_normalize(transform.quat_mult(r["quat_bn"], q_mount))
     theta_ref = va_ref = q_change = dv_sf = None
     if mode == "imu":
-        t_c, c_th = _cumulative(rimu.time_s, rimu.dtheta_rad, dt0)
-        _, c_dv = _cumulative(rimu.time_s, rimu.dvel_m_s, dt0)
         centri = np.cross(rrate, np.cross(rrate, lever)) * rdt[:, None]
-        _, c_ce = _cumulative(rimu.time_s, centri, dt0)
-        th = _interp_rows(tb, t_c, c_th)
-        dv = _interp_rows(tb, t_c, c_dv)
-        ce = _interp_rows(tb, t_c, c_ce)
+        # increments over exactly each interval between epochs (nav.increments)
+        rimu_gap = increments.GAP_FACTOR * increments.sample_spacing(rimu.time_s)
+        t_c, c = increments.cumulative(rimu.time_s, np.hstack([rimu.dtheta_rad, rimu.dvel_m_s,
+                                                               centri]), dt0)
+        at = increments.integral_at(t_c, c, tb, rimu_gap)
+        th, dv, ce = at[:, 0:3], at[:, 3:6], at[:, 6:9]
         # a gap in the reference IMU inside an interval makes its increments unusable
-        rd = np.diff(rimu.time_s)
-        gaps = np.concatenate([[0], np.cumsum(rd > 2.5 * np.median(rd))])
-        n_gap = gaps[np.clip(np.searchsorted(rimu.time_s, tb, side="right") - 1, 0, None)]
-        ends_ok = _bracket_ok(rimu.time_s, tb)
-        ref_imu_ok[1:] = (np.diff(n_gap) == 0) & ends_ok[1:] & ends_ok[:-1]
+        ref_imu_ok[1:] = ~increments.overlaps_gap(rimu.time_s, dt0, rimu_gap, tb[:-1], tb[1:])
         theta_ref = np.zeros_like(th)
         va_ref = np.zeros_like(th)
         theta_ref[1:] = np.diff(th, axis=0) @ c_mount          # = C_mount^T x, row form
@@ -417,24 +429,71 @@ def _prepare(log: CalibrationLog, cfg: EkfConfig) -> _Prepared:
         gc = _gravity_minus_coriolis(lat, h, vel)
         dv_sf = np.zeros((tb.size, 3))
         dv_sf[1:] = np.diff(vel, axis=0) - 0.5 * (gc[1:] + gc[:-1]) * dtb[:, None]
-    return _Prepared(bounds, tb, lat, lon, h, vel, quat,
+    # rates at the epochs (+-10 ms): their change over an interval is what a time offset
+    # of the stamps turns into an apparent bias
+    gap_dt = increments.GAP_FACTOR * mems_spacing
+    w_ep = increments.rate_at(mems.time_s, mems.dtheta_rad, dt_nom, tb, 0.01, gap_dt)
+    f_ep = increments.rate_at(mems.time_s, mems.dvel_m_s, dt_nom, tb, 0.01, gap_dt)
+    du_g, du_a = np.zeros((tb.size, 3)), np.zeros((tb.size, 3))
+    du_g[1:] = np.diff(w_ep, axis=0) / np.diff(tb)[:, None]
+    du_a[1:] = np.diff(f_ep, axis=0) / np.diff(tb)[:, None]
+    return _Prepared(bounds, split, tb, lat, lon, h, vel, quat,
                      transform.quat_to_euler(r["quat_bn"]), pos_s, vel_s, att_s, theta_ref,
-                     va_ref, q_change, dv_sf, mode, defaults, ref_ok, ref_imu_ok)
+                     va_ref, q_change, dv_sf, mode, defaults, du_g, du_a, ref_ok, ref_imu_ok)
 
 
-def _bracket_ok(time_s, t_query, factor: float = 2.5):
-    """True where t_query falls on a sample or between two samples no further apart than
-    ``factor`` times the median spacing (linear interpolation is trustworthy)."""
-    med = float(np.median(np.diff(time_s))) if time_s.size > 1 else 0.0
-    j = np.clip(np.searchsorted(time_s, t_query, side="right"), 1, time_s.size - 1)
-    exact = np.isclose(time_s[j - 1], t_query, rtol=0.0, atol=1e-9)
-    inside = (t_query >= time_s[0]) & (t_query <= time_s[-1])
-    return inside & (exact | (time_s[j] - time_s[j - 1] <= factor * med))
+def _restart_from_reference(prep: _Prepared, i: int, x: np.ndarray, p_s: np.ndarray,
+                            scale: np.ndarray):
+    """The mechanization restarted at epoch i from the reference corrected by the current
+    estimate of its errors (estimate minus truth): the navigation errors then *are* the
+    errors of that estimate, so their covariance rows are the reference error states'
+    (psi = E(euler) datt). Returns (lat, lon, h, vel, quat, scaled covariance)."""
+    e = M.euler_error_to_ned(prep.euler_ref[i])
+    rm, rn = earth.principal_radii(prep.lat[i])
+    dp, dv, datt = x[M.REF_DP], x[M.REF_DV], x[M.REF_DATT]
+    lat = prep.lat[i] - dp[0] / (rm + prep.h[i])
+    lon = prep.lon[i] - dp[1] / ((rn + prep.h[i]) * np.cos(prep.lat[i]))
+    h = prep.h[i] + dp[2]
+    vel = prep.vel[i] - dv
+    quat = transform.quat_normalize(transform.quat_mult(transform.quat_from_rotvec(-e @ datt),
+                                                        prep.quat[i]))
+    p = p_s * np.outer(scale, scale)
+    n = p.shape[0]
+    t = np.eye(n)                       # new state = T old state
+    for nav, ref, m in ((M.PSI, M.REF_DATT, e), (M.DP, M.REF_DP, np.eye(3)),
+                        (M.DV, M.REF_DV, np.eye(3))):
+        t[nav, :] = 0.0
+        t[nav, ref] = m
+    p = t @ p @ t.T
+    return lat, lon, h, vel, quat, p / np.outer(scale, scale)
+
+
+def _timing_report(log: CalibrationLog, prep: _Prepared, restarts: int) -> dict:
+    """What the clocks did to the IMU stamps, the reference outages (no update uses data
+    across them) and the epochs left without reference."""
+    ref_t = log.reference.time_s
+    out = outages(ref_t, increments.sample_spacing(ref_t))
+    clocks = log.metadata.extra.get("clock", {})
+    warnings = clock_warnings(clocks)
+    return {"clocks": clocks, "reference_outages_s": [[a, b] for a, b in out],
+            "reference_outage_seconds": float(sum(b - a for a, b in out)),
+            "epochs_without_reference": int((~prep.ref_ok).sum()),
+            "restarts_after_mems_gaps": restarts,
+            "intervals_with_mems_gap": int(sum(
+                bool(np.any(prep.mems.gap[a + 1:b + 1]))
+                for a, b in zip(prep.bounds[:-1], prep.bounds[1:], strict=True))),
+            "warnings": warnings}
 
 
 def _euler_ned_cov(euler, att_sigma):
     e = M.euler_error_to_ned(euler)
     return e @ np.diag(att_sigma**2) @ e.T
+
+
+#: A pass whose time-offset estimate exceeds this many sigmas (and 0.1 ms) is repeated with
+#: it applied to the MEMS stamps: the offset enters the filter to first order only.
+TIME_OFFSET_REPEAT_SIGMA = 3.0
+TIME_OFFSET_REPEAT_S = 1e-4
 
 
 def run_ekf(log: CalibrationLog, config: EkfConfig | None = None,
@@ -444,17 +503,41 @@ def run_ekf(log: CalibrationLog, config: EkfConfig | None = None,
 
     factory: optional prior (``resolve_prior``); progress(phase, fraction) is called now and
     then. Returns an EkfResult whose coefficients describe the errors remaining in the
-    logged MEMS data.
+    logged MEMS data. The time offset of the MEMS stamps is a state; where a pass finds it
+    significant (TIME_OFFSET_REPEAT_*), the pass is repeated with it applied (at most
+    twice), as the smoother re-preintegrates with its estimate.
     """
     cfg = config or EkfConfig()
     t_wall = _time.perf_counter()
     report_progress = progress or (lambda phase, frac: None)
-    log = log.on_reference_clock()
+    log = log.on_reference_clock(cfg.regularize_stamps)
+    applied = 0.0
+    for attempt in range(3):
+        res = _filter_pass(log, cfg, factory, report_progress, applied)
+        to = res.report["time_offset"]
+        residual = to["estimated_s"] - applied
+        big = abs(residual) > max(TIME_OFFSET_REPEAT_SIGMA * to["sigma_s"],
+                                  TIME_OFFSET_REPEAT_S)
+        if attempt == 2 or not (cfg.estimate_time_offset and big):
+            break
+        applied += residual
+        m = log.mems
+        log = replace(log, mems=ImuSamples(m.time_s + residual, m.dtheta_rad, m.dvel_m_s,
+                                           m.temperature_c, m.counter))
+    res.report["time_offset"]["passes"] = attempt + 1
+    res.report["ekf"]["run_time_s"] = _time.perf_counter() - t_wall
+    return res
+
+
+def _filter_pass(log: CalibrationLog, cfg: EkfConfig, factory: CoefficientSet | None,
+                 report_progress, applied_offset_s: float) -> EkfResult:
+    """One pass of the filter over a log on the reference clock, whose MEMS stamps carry
+    ``applied_offset_s`` of time offset already estimated."""
+    t_wall = _time.perf_counter()
     prior = resolve_prior(log, factory, cfg)
     prep = _prepare(log, cfg)
-    mems, meta = log.mems, log.metadata
+    meta = log.metadata
     noise = prior.noise
-    dt_nom = 1.0 / float(meta.mems_rate_hz)
     q_mount = transform.euler_to_quat(*meta.mounting_rpy_rad)
     c_mount = transform.quat_to_dcm(q_mount)
     n_s, n_a = M.N_STATE, M.N_AUG
@@ -478,6 +561,8 @@ def run_ekf(log: CalibrationLog, config: EkfConfig | None = None,
     scale[M.NU_A] = np.maximum(noise.accel_vrw, 1e-7) * np.sqrt(cfg.update_dt_s)
     scale[M.W_DV] = 1e-3
     scale[M.W_DATT] = 1e-5
+    tau_sigma = cfg.time_offset_sigma_s if cfg.estimate_time_offset else 1e-9
+    scale[M.TAU] = tau_sigma
     scale[M.DV_START] = scale[M.DV]
     inv_scale = 1.0 / scale
 
@@ -501,6 +586,7 @@ def run_ekf(log: CalibrationLog, config: EkfConfig | None = None,
     p0[M.CAL, M.CAL] = np.diag(prior.sigma**2)
     p0[M.REF_BG, M.REF_BG] = np.eye(3) * cfg.ref_gyro_bias_sigma_rad_s**2
     p0[M.REF_BA, M.REF_BA] = np.eye(3) * cfg.ref_accel_bias_sigma_m_s2**2
+    p0[M.TAU, M.TAU] = tau_sigma**2
     s_perm = scale[:n_s]
     P = p0 * np.outer(inv_scale[:n_s], inv_scale[:n_s])
     x = np.zeros(n_s)            # physical error-state estimate (ref parts persist)
@@ -524,28 +610,29 @@ def run_ekf(log: CalibrationLog, config: EkfConfig | None = None,
                  "skipped_mems_gap": 0, "skipped_reference_gap": 0} for k in OBS_TYPES}
     gate2 = cfg.gate_sigma**2
     eye3 = np.eye(3)
-    mt, mth, mdv = mems.time_s, mems.dtheta_rad, mems.dvel_m_s
+    mt, mth, mdv = prep.mems.time_s, prep.mems.dtheta_rad, prep.mems.dvel_m_s
+    mdt, mgap = prep.mems.dt_s, prep.mems.gap
     phi_p = phi_v = phi_att = 1.0
     n_updates = 0
+    restart, restarts = False, 0
     t_prop = t_upd = 0.0
     last_prog = -1.0
     report_progress("ekf", 0.0)
 
     for i in range(1, n_ep):
         ka_, kb_ = int(prep.bounds[i - 1]), int(prep.bounds[i])
-        t_seg = mt[ka_ - 1:kb_ + 1]
-        dts = np.diff(t_seg)                         # (m + 1,) for samples ka_ .. kb_
-        if np.any(dts <= 0):
-            raise MemscalError(f"MEMS time stamps not increasing near t = {t_seg[0]:.3f} s")
+        dts = mdt[ka_:kb_ + 1]                       # (m + 1,) for samples ka_ .. kb_
+        if np.any(dts[1:] <= 0):
+            raise MemscalError(f"MEMS time stamps not increasing near t = {mt[ka_]:.3f} s")
         tp0 = _time.perf_counter()
         # 1. corrected increments and mechanization
         ik_g = np.linalg.inv(eye3 + kg)
         ik_a = np.linalg.inv(eye3 + ka)
         cth = (mth[ka_:kb_ + 1] - (bg + ggm)[None, :] * dts[:, None]) @ ik_g.T
         cdv = (mdv[ka_:kb_ + 1] - (ba + agm)[None, :] * dts[:, None]) @ ik_a.T
-        t_int = t_seg[1:]
+        t_int = mt[ka_:kb_ + 1]
         dt_i = float(t_int[-1] - t_int[0])
-        gap = bool(np.any(dts[1:] > 1.5 * dt_nom))
+        gap = bool(np.any(mgap[ka_ + 1:kb_ + 1]))
         state0 = strapdown.NavState(float(t_int[0]), lat, lon, h, vel, quat)
         sol = strapdown.integrate(state0, t_int, cth, cdv, vertical="free")
         kin = M.IntervalKinematics(dts[1:], sol.quat_bn, cth[1:], cdv[1:], sol.lat_rad,
@@ -558,6 +645,9 @@ def run_ekf(log: CalibrationLog, config: EkfConfig | None = None,
         phi = np.eye(n_s)
         phi[M.NAV, M.NAV] = a_nav
         phi[M.NAV, M.CAL] = b_nav
+        # the time offset acts as a bias of tau du over the interval
+        phi[M.NAV, M.TAU] = (b_nav[:, 0:3] @ prep.du_g[i] + b_nav[:, 12:15] @ prep.du_a[i]
+                             )[:, None]
         phi[M.REF_DP, M.REF_DP] *= phi_p
         phi[M.REF_DV, M.REF_DV] *= phi_v
         phi[M.REF_DATT, M.REF_DATT] *= phi_att
@@ -578,8 +668,9 @@ def run_ekf(log: CalibrationLog, config: EkfConfig | None = None,
         pa = np.zeros((n_a, n_a))
         pa[:n_s, :n_s] = P
         qa = np.zeros((n_a, n_a))
-        qa[M.NAV, 54:60] = qy[:15, 15:21]
-        qa[54:60, 54:60] = qy[15:21, 15:21]
+        noise_sl = slice(M.NU_G.start, M.NU_A.stop)
+        qa[M.NAV, noise_sl] = qy[:15, 15:21]
+        qa[noise_sl, noise_sl] = qy[15:21, 15:21]
         qa[M.REF_DV, M.W_DV] = np.diag(q_vs)
         qa[M.W_DV, M.W_DV] = np.diag(q_vs)
         qa[M.REF_DATT, M.W_DATT] = np.diag(q_as)
@@ -602,8 +693,11 @@ def run_ekf(log: CalibrationLog, config: EkfConfig | None = None,
         q_e = sol.quat_bn[-1]
         ref_ok = bool(prep.ref_ok[i])
         for k in ("position", "velocity"):
-            if use[k] and not ref_ok:
-                stats[k]["skipped_reference_gap"] += 1
+            if use[k] and (gap or not ref_ok):
+                stats[k]["skipped_mems_gap" if gap else "skipped_reference_gap"] += 1
+        # MEMS samples lost in this interval: its solution no longer follows the car, so no
+        # observation compares it; it restarts from the reference below
+        ref_ok = ref_ok and not gap
         if use["position"] and ref_ok:
             rm, rn = earth.principal_radii(lat_e)
             dlon = (lon_e - prep.lon[i] + np.pi) % (2.0 * np.pi) - np.pi
@@ -683,6 +777,7 @@ def run_ekf(log: CalibrationLog, config: EkfConfig | None = None,
                             np.full(3, cfg.va_floor_m_s**2)))
         t_e = float(t_int[-1])
         for name, z, hm, rdiag in obs:
+            hm[:, M.TAU.start] = hm[:, M.BG] @ prep.du_g[i] + hm[:, M.BA] @ prep.du_a[i]
             col = OBS_TYPES.index(name) * 3
             st = stats[name]
             ni = hist.normalized_innovation[i - 1, col:col + 3]
@@ -714,6 +809,11 @@ def run_ekf(log: CalibrationLog, config: EkfConfig | None = None,
         bg, kg = M.fold_calibration(bg, kg, x[M.BG], x[M.KG].reshape(3, 3))
         ba, ka = M.fold_calibration(ba, ka, x[M.BA], x[M.KA].reshape(3, 3))
         x[: M.REF_BG.start] = 0.0
+        restart = restart or gap
+        if restart and prep.ref_ok[i]:
+            lat, lon, h, vel, quat, P = _restart_from_reference(prep, i, x, P, scale[:n_s])
+            restarts += 1
+            restart = False
         # history
         k = i - 1
         hist.time_s[k] = t_e
@@ -725,7 +825,7 @@ def run_ekf(log: CalibrationLog, config: EkfConfig | None = None,
         hist.accel_gm[k] = agm
         hist.sigma[k] = np.sqrt(np.maximum(np.diag(P), 0.0)) * s_perm
         hist.nav_correction[k] = np.concatenate([psi, dp, dv])
-        hist.reference_errors[k] = x[M.REF_BG.start:]
+        hist.reference_errors[k] = x[M.REF_BG.start:M.REF_DATT.stop]
         frac = i / (n_ep - 1)
         if frac - last_prog >= 0.02:
             report_progress("ekf", frac)
@@ -773,7 +873,22 @@ def run_ekf(log: CalibrationLog, config: EkfConfig | None = None,
             "config": cfg_dict,
         },
         "history": hist.downsampled(cfg.history_report_points),
+        "timing": _timing_report(log, prep, restarts),
+        "time_offset": {
+            "declared_s": log.metadata.extra.get("clock", {}).get("mems", {}).get(
+                "offset_s", log.metadata.mems_time_offset_s),
+            "estimated_s": float(x[M.TAU][0]) + applied_offset_s,
+            "sigma_s": float(np.sqrt(P[M.TAU, M.TAU][0, 0]) * s_perm[M.TAU][0]),
+            "estimated": cfg.estimate_time_offset, "prior_sigma_s": tau_sigma,
+            "total_s": float(x[M.TAU][0]) + applied_offset_s + float(
+                log.metadata.extra.get("clock", {}).get("mems", {}).get(
+                    "offset_s", log.metadata.mems_time_offset_s) or 0.0),
+            "meaning": "t_mems + declared + estimated = t_reference for the same motion"},
     }
+    report["quality"] = assess(
+        {k: {"chi2": stats[k]["nis_sum"], "dim": stats[k]["accepted"]} for k in OBS_TYPES
+         if use[k]}, {k: gating[k] for k in OBS_TYPES if use[k]},
+        report["timing"]["warnings"])
     coeffs = CoefficientSet(
         gyro=SensorCoefficients(bias=bg, matrix=kg, bias_sigma=sig[0:3],
                                 matrix_sigma=sig[3:12].reshape(3, 3),

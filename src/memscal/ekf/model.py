@@ -30,7 +30,7 @@ of the calibration states into attitude and velocity is integrated sample by sam
 (``sum C_bn(k) dtheta_k``, ``sum C_bn(k) (x) dtheta_k^T``), so it stays exact to first order
 while the car turns.
 
-State layout (``N_STATE = 54`` permanent + ``N_TEMP = 15`` per-interval states):
+State layout (``N_STATE = 55`` permanent + ``N_TEMP = 15`` per-interval states):
 
 =====  ==========  =====================================================================
 index  name        meaning
@@ -49,11 +49,14 @@ index  name        meaning
 45-47  ref_dp      reference position error, NED m, Gauss-Markov   (nuisance)
 48-50  ref_dv      reference velocity error, NED m/s, Gauss-Markov (nuisance)
 51-53  ref_datt    reference roll, pitch, heading error, rad, GM   (nuisance)
-54-56  nu_g        integral of MEMS gyro white noise over the interval, body, rad   (temp)
-57-59  nu_a        integral of MEMS accel white noise over the interval, body, m/s  (temp)
-60-62  w_dv        reference-velocity GM driving noise over the interval, m/s      (temp)
-63-65  w_datt      reference-attitude GM driving noise over the interval, rad      (temp)
-66-68  dv_start    velocity error at the interval start (a clone), NED m/s          (temp)
+54     tau         MEMS-to-reference time offset residual, s: a MEMS sample stamped t
+                   holds the motion of reference time t + tau (an apparent bias of
+                   tau dw/dt and tau df/dt over each interval)
+55-57  nu_g        integral of MEMS gyro white noise over the interval, body, rad   (temp)
+58-60  nu_a        integral of MEMS accel white noise over the interval, body, m/s  (temp)
+61-63  w_dv        reference-velocity GM driving noise over the interval, m/s      (temp)
+64-66  w_datt      reference-attitude GM driving noise over the interval, rad      (temp)
+67-69  dv_start    velocity error at the interval start (a clone), NED m/s          (temp)
 =====  ==========  =====================================================================
 
 The temporary states make the correlation between the white sensor noise that drives the
@@ -63,7 +66,7 @@ interval start makes the derived velocity-increment observation exact; they exis
 start of an interval to the end of its updates and are then marginalized out.
 
 Public names: N_STATE, N_TEMP, N_AUG, PSI, BG_GM, DP, DV, BA_GM, BG, KG, BA, KA, REF_BG,
-REF_BA, REF_DP, REF_DV, REF_DATT, NU_G, NU_A, W_DV, W_DATT, DV_START, NAV, CAL, STATE_NAMES,
+REF_BA, REF_DP, REF_DV, REF_DATT, TAU, NU_G, NU_A, W_DV, W_DATT, DV_START, NAV, CAL, STATE_NAMES,
 CAL_NAMES, SensorNoise, nav_error_matrices, IntervalKinematics, interval_transition,
 euler_error_to_ned, fold_calibration, calibration_jacobian.
 """
@@ -92,17 +95,18 @@ REF_BA = slice(42, 45)
 REF_DP = slice(45, 48)
 REF_DV = slice(48, 51)
 REF_DATT = slice(51, 54)
-NU_G = slice(54, 57)
-NU_A = slice(57, 60)
-W_DV = slice(60, 63)
-W_DATT = slice(63, 66)
-DV_START = slice(66, 69)
+TAU = slice(54, 55)
+NU_G = slice(55, 58)
+NU_A = slice(58, 61)
+W_DV = slice(61, 64)
+W_DATT = slice(64, 67)
+DV_START = slice(67, 70)
 
 #: Navigation part with dynamics (psi, bg_gm, dp, dv, ba_gm).
 NAV = slice(0, 15)
 #: Calibration part (bg, Kg, ba, Ka): what the coefficients file carries.
 CAL = slice(15, 39)
-N_STATE = 54
+N_STATE = 55
 N_TEMP = 15
 N_AUG = N_STATE + N_TEMP
 
@@ -126,7 +130,7 @@ def _names() -> list[str]:
     out += [f"Ka_{a}{b}" for a in _AX for b in _AX]
     out += [f"ref_bg_{a}" for a in _AX] + [f"ref_ba_{a}" for a in _AX]
     out += [f"ref_dp_{a}" for a in _NED] + [f"ref_dv_{a}" for a in _NED]
-    out += ["ref_droll", "ref_dpitch", "ref_dheading"]
+    out += ["ref_droll", "ref_dpitch", "ref_dheading", "time_offset"]
     out += [f"nu_g_{a}" for a in _AX] + [f"nu_a_{a}" for a in _AX]
     out += [f"w_dv_{a}" for a in _NED] + ["w_droll", "w_dpitch", "w_dheading"]
     out += [f"dv_start_{a}" for a in _NED]

@@ -4,10 +4,13 @@ drift and calibration (bias, scale-factor and misalignment) variables, solved by
 
 Modules: config (SmootherConfig), problem (log -> keyframes and reference in ECEF), factors
 (the native gtsam factors), prior (factory coefficients and noise model), smoother (Smoother,
-calibrate, solve_batch_lm), result (CalibrationResult, compare_with_truth).
+solve_batch_lm), stream (calibrate, calibrate_file: the one path of a calibration), result
+(CalibrationResult, compare_with_truth).
 """
 
 from memscal.graph.config import SmootherConfig
-from memscal.graph.smoother import PartialEstimate, Smoother, calibrate, solve_batch_lm
+from memscal.graph.smoother import PartialEstimate, Smoother, solve_batch_lm
+from memscal.graph.stream import calibrate, calibrate_file
 
-__all__ = ["PartialEstimate", "Smoother", "SmootherConfig", "calibrate", "solve_batch_lm"]
+__all__ = ["PartialEstimate", "Smoother", "SmootherConfig", "calibrate", "calibrate_file",
+           "solve_batch_lm"]

@@ -70,6 +70,12 @@ class SmootherConfig:
     use_position: bool = True
     use_increments: bool = True
     use_standstill: bool = False
+    # IMU stamps regularized against the sample counter (memscal.io.timing)
+    regularize_stamps: bool = True
+    # the MEMS-to-reference time offset (on top of the log's declared one) is estimated,
+    # with this prior sigma (s): 10 ms covers host-stamped logs
+    estimate_time_offset: bool = True
+    time_offset_sigma_s: float = REF.MEMS_TIME_OFFSET_SIGMA_S
     reference_error_model: str = "gauss_markov"
     reference_pos_tau_s: float = REF.POS_TAU_S
     reference_vel_tau_s: float = REF.VEL_TAU_S

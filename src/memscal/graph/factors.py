@@ -5,8 +5,9 @@ Variables (gtsam.symbol_shorthand vocabulary, plus one letter of ours):
     V(k)  Vector3, MEMS velocity in ECEF, m/s
     B(k)  imuBias.ConstantBias [accel m/s^2, gyro rad/s]: the effective bias left in the
           (already corrected) MEMS data over interval k (keyframe k to k+1)
-    C     Vector24, symbol 'c': the calibration [bg(3) rad/s, ba(3) m/s^2, Kg(9), Ka(9)],
-          matrices row-major (the coefficients-file model of docs/coefficients.md)
+    C     Vector25, symbol 'c': the calibration [bg(3) rad/s, ba(3) m/s^2, Kg(9), Ka(9)],
+          matrices row-major (the coefficients-file model of docs/coefficients.md), and
+          the residual time offset tau (s) of the MEMS stamps against the reference
     RB    imuBias, symbol 'r': constant bias of the reference IMU [accel, gyro]; a
           navigation-grade reference still has ~0.01 deg/h, the size of what we estimate
     S(k)  Pose3, symbol 's': the pose (body to ECEF) of a stretch at rest whose first
@@ -21,7 +22,8 @@ writing d through B and C makes this factor linear in (B(k), B(k+1), C): an exac
 JacobianFactor in a LinearContainerFactor. The paper's increment observations
 ``Theta_MEMS - Theta_ref = B_g dt`` and ``Va_MEMS - Va_ref = B_a dt`` are linear in B(k).
 
-Public names: X, V, B, C_KEY, RB_KEY, CAL_DIM, C_DIM, CAL_NAMES, pseudo_samples, imu_factor,
+Public names: X, V, B, C_KEY, RB_KEY, CAL_DIM, C_DIM, CAL_NAMES, C_NAMES, SL_TAU,
+pseudo_samples, imu_factor,
 gauss_markov_factor,
 drift_prior_factor, reference_imu_factor, reference_bias_prior, pose_prior,
 reference_pose_gm_factor,
@@ -42,13 +44,18 @@ C_KEY = gtsam.symbol("c", 0)
 RB_KEY = gtsam.symbol("r", 0)
 #: Calibration elements of the MEMS unit.
 CAL_DIM = 24
-#: Dimension of C.
-C_DIM = 24
+#: Dimension of C: the calibration and the MEMS-to-reference time offset.
+C_DIM = 25
 #: Names of the 24 calibration elements, in the order of C.
 CAL_NAMES = ([f"gyro.bias[{i}]" for i in range(3)] + [f"accel.bias[{i}]" for i in range(3)]
              + [f"gyro.matrix[{i}][{j}]" for i in range(3) for j in range(3)]
              + [f"accel.matrix[{i}][{j}]" for i in range(3) for j in range(3)])
+#: Names of all elements of C.
+C_NAMES = [*CAL_NAMES, "time_offset_s"]
 SL_BG, SL_BA, SL_KG, SL_KA = slice(0, 3), slice(3, 6), slice(6, 15), slice(15, 24)
+#: The time offset tau, s: a MEMS sample stamped t (on the reference clock after the
+#: declared offset) holds the motion of reference time t + tau.
+SL_TAU = slice(24, 25)
 
 _ZERO_BIAS = gtsam.imuBias.ConstantBias()
 
@@ -149,50 +156,63 @@ def imu_factor(k: int, omegas, accs, dts, gravity_e, gyro_noise: float, accel_no
     return gtsam.ImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k), pim)
 
 
-def _drift_rows(tinv_a, tinv_g, tinv_a_prev, tinv_g_prev, phi_a, phi_g, u_a_prev, u_a,
-                u_g_prev, u_g):
-    """Blocks of d(k) - phi d(k-1) in terms of B(k), B(k-1), C (rows: accel, gyro)."""
+def _drift_rows(lin: dict, lin_prev: dict, phi_a, phi_g, iv: dict, iv_prev: dict | None):
+    """Blocks of d(k) - phi d(k-1) in terms of B(k), B(k-1), C (rows: accel, gyro), and the
+    constant part, from ``d = (I + K^) B - (b - b^) - (K - K^) u - (tau - tau^) (I + K^) du
+    + d^``. lin/lin_prev: the corrections each interval was built with {'ba', 'bg', 'ka',
+    'kg', 'tau'}; iv/iv_prev: the intervals' mean corrected specific force and rate
+    {'u_a', 'u_g'} (m/s^2, rad/s) and their rates of change {'du_a', 'du_g'} (per s: the
+    change from the interval's start to its end over its length), which a time offset
+    ``tau`` of the MEMS stamps turns into an apparent bias. iv_prev None: the first
+    interval of a chain (no previous term)."""
+    eye = np.eye(3)
+    t_a, t_g = eye + lin["ka"], eye + lin["kg"]
     a_next = np.zeros((6, 6))
-    a_next[:3, :3] = tinv_a
-    a_next[3:, 3:] = tinv_g
+    a_next[:3, :3] = t_a
+    a_next[3:, 3:] = t_g
     a_prev = np.zeros((6, 6))
-    a_prev[:3, :3] = -phi_a[:, None] * tinv_a_prev
-    a_prev[3:, 3:] = -phi_g[:, None] * tinv_g_prev
     a_c = np.zeros((6, C_DIM))
     r = np.arange(3)
-    a_c[r, SL_BA.start + r] = -(1.0 - phi_a)
-    a_c[3 + r, SL_BG.start + r] = -(1.0 - phi_g)
-    for i in range(3):
-        a_c[i, SL_KA.start + 3 * i: SL_KA.start + 3 * i + 3] = -(u_a - phi_a[i] * u_a_prev)
-        a_c[3 + i, SL_KG.start + 3 * i: SL_KG.start + 3 * i + 3] = -(u_g - phi_g[i] * u_g_prev)
-    return a_next, a_prev, a_c
-
-
-def gauss_markov_factor(k: int, lin_prev: dict, lin: dict, phi_a, phi_g, q_sigma, u_prev, u,
-                        d_prev, d):
-    """Gauss-Markov step from interval k-1 to k. lin_prev/lin: the corrections applied to
-    the data of the two intervals {'tinv_a', 'tinv_g', 'ba', 'bg', 'ka', 'kg'}; u_prev/u:
-    (u_a, u_g) mean corrected specific force (m/s^2) and rate (rad/s) of the two intervals;
-    d_prev/d: the drift estimates (6,) [accel, gyro] removed from them; q_sigma (6,)."""
-    (ua0, ug0), (ua1, ug1) = u_prev, u
-    a_next, a_prev, a_c = _drift_rows(lin["tinv_a"], lin["tinv_g"], lin_prev["tinv_a"],
-                                      lin_prev["tinv_g"], phi_a, phi_g, ua0, ua1, ug0, ug1)
-    rhs_a = lin["ba"] - phi_a * lin_prev["ba"] + lin["ka"] @ ua1 \
-        - phi_a * (lin_prev["ka"] @ ua0) + d[:3] - phi_a * d_prev[:3]
-    rhs_g = lin["bg"] - phi_g * lin_prev["bg"] + lin["kg"] @ ug1 \
-        - phi_g * (lin_prev["kg"] @ ug0) + d[3:] - phi_g * d_prev[3:]
-    return linear((B(k), a_next), (B(k - 1), a_prev), (C_KEY, a_c),
-                  rhs=-np.concatenate([rhs_a, rhs_g]), sigmas=q_sigma)
-
-
-def drift_prior_factor(k: int, lin: dict, sigma, u, d):
-    """Stationary prior d(k) ~ N(0, sigma^2) on the first interval of a chain."""
     zero = np.zeros(3)
-    a_next, _, a_c = _drift_rows(lin["tinv_a"], lin["tinv_g"], lin["tinv_a"], lin["tinv_g"],
-                                 zero, zero, zero, u[0], zero, u[1])
-    rhs = np.concatenate([lin["ba"] + lin["ka"] @ u[0] + d[:3],
-                          lin["bg"] + lin["kg"] @ u[1] + d[3:]])
-    return linear((B(k), a_next), (C_KEY, a_c), rhs=-rhs, sigmas=sigma)
+    pa = phi_a if iv_prev is not None else zero
+    pg = phi_g if iv_prev is not None else zero
+    ivp = iv_prev or {k: zero for k in ("u_a", "u_g", "du_a", "du_g")}
+    tp_a, tp_g = eye + lin_prev["ka"], eye + lin_prev["kg"]
+    a_prev[:3, :3] = -pa[:, None] * tp_a
+    a_prev[3:, 3:] = -pg[:, None] * tp_g
+    a_c[r, SL_BA.start + r] = -(1.0 - pa)
+    a_c[3 + r, SL_BG.start + r] = -(1.0 - pg)
+    for i in range(3):
+        a_c[i, SL_KA.start + 3 * i: SL_KA.start + 3 * i + 3] = -(iv["u_a"] - pa[i] * ivp["u_a"])
+        a_c[3 + i, SL_KG.start + 3 * i: SL_KG.start + 3 * i + 3] = -(iv["u_g"]
+                                                                      - pg[i] * ivp["u_g"])
+    v_a, vp_a = t_a @ iv["du_a"], tp_a @ ivp["du_a"]
+    v_g, vp_g = t_g @ iv["du_g"], tp_g @ ivp["du_g"]
+    a_c[:3, SL_TAU.start] = -(v_a - pa * vp_a)
+    a_c[3:, SL_TAU.start] = -(v_g - pg * vp_g)
+    const_a = (lin["ba"] - pa * lin_prev["ba"] + lin["ka"] @ iv["u_a"]
+               - pa * (lin_prev["ka"] @ ivp["u_a"]) + lin["tau"] * v_a
+               - pa * lin_prev["tau"] * vp_a)
+    const_g = (lin["bg"] - pg * lin_prev["bg"] + lin["kg"] @ iv["u_g"]
+               - pg * (lin_prev["kg"] @ ivp["u_g"]) + lin["tau"] * v_g
+               - pg * lin_prev["tau"] * vp_g)
+    return a_next, a_prev, a_c, np.concatenate([const_a, const_g])
+
+
+def gauss_markov_factor(k: int, lin_prev: dict, lin: dict, phi_a, phi_g, q_sigma,
+                        iv_prev: dict, iv: dict, d_prev, d):
+    """Gauss-Markov step from interval k-1 to k (see _drift_rows); d_prev/d: the drift
+    estimates (6,) [accel, gyro] removed from the two intervals' data; q_sigma (6,)."""
+    a_next, a_prev, a_c, const = _drift_rows(lin, lin_prev, phi_a, phi_g, iv, iv_prev)
+    const = const + np.concatenate([d[:3] - phi_a * d_prev[:3], d[3:] - phi_g * d_prev[3:]])
+    return linear((B(k), a_next), (B(k - 1), a_prev), (C_KEY, a_c), rhs=-const,
+                  sigmas=q_sigma)
+
+
+def drift_prior_factor(k: int, lin: dict, sigma, iv: dict, d):
+    """Stationary prior d(k) ~ N(0, sigma^2) on the first interval of a chain."""
+    a_next, _, a_c, const = _drift_rows(lin, lin, np.zeros(3), np.zeros(3), iv, None)
+    return linear((B(k), a_next), (C_KEY, a_c), rhs=-(const + d), sigmas=sigma)
 
 
 def reference_imu_factor(k: int, omegas, accs, dts, gravity_e, gyro_noise: float,
@@ -249,9 +269,11 @@ def _whitened(cov: np.ndarray) -> np.ndarray:
 
 def reference_pose_gm_factor(k: int, xhat_i: gtsam.Pose3, xhat_j: gtsam.Pose3, rot_i, pos_i,
                              rot_j, pos_j, phi_att: float, phi_pos: float, q_att_e, q_pos_e,
-                             use_attitude: bool = True, use_position: bool = True):
-    """Reference attitude and position from keyframe k to k+1 with first-order Gauss-Markov
-    reference errors, decorrelated by differencing (Bryson and Henrikson 1968): with
+                             use_attitude: bool = True, use_position: bool = True,
+                             k_next: int | None = None):
+    """Reference attitude and position from keyframe k to k_next (default k+1; later across
+    a reference outage) with first-order Gauss-Markov reference errors, decorrelated by
+    differencing (Bryson and Henrikson 1968): with
     eps = Log(R_ref R^T) (ECEF rotation error) and rho = p_ref - p, the step
     ``[eps_j - phi_att eps_i, rho_j - phi_pos rho_i]`` is white with covariance q (ECEF).
     Linearized at the current poses xhat (R = Rhat Exp(d_rot), p = that + Rhat d_t): exact
@@ -282,19 +304,21 @@ def reference_pose_gm_factor(k: int, xhat_i: gtsam.Pose3, xhat_j: gtsam.Pose3, r
     for i, c in enumerate(covs):
         cov[3 * i:3 * i + 3, 3 * i:3 * i + 3] = c
     w = _whitened(cov)
-    jf = gtsam.JacobianFactor(X(k), w @ np.vstack(a_i), X(k + 1), w @ np.vstack(a_j),
+    kn = k + 1 if k_next is None else k_next
+    jf = gtsam.JacobianFactor(X(k), w @ np.vstack(a_i), X(kn), w @ np.vstack(a_j),
                               w @ np.concatenate(b), gtsam.noiseModel.Unit.Create(n))
     lin = gtsam.Values()
     lin.insert(X(k), xhat_i)
-    lin.insert(X(k + 1), xhat_j)
+    lin.insert(X(kn), xhat_j)
     return gtsam.LinearContainerFactor(jf, lin)
 
 
-def reference_velocity_gm_factor(k: int, vel_i, vel_j, phi_vel: float, q_vel_e):
+def reference_velocity_gm_factor(k: int, vel_i, vel_j, phi_vel: float, q_vel_e,
+                                 k_next: int | None = None):
     """Reference velocity with Gauss-Markov errors, differenced: with nu = v_ref - V,
-    ``nu_j - phi nu_i`` is white (ECEF); exactly linear in V(k), V(k+1)."""
+    ``nu_j - phi nu_i`` is white (ECEF); exactly linear in V(k), V(k_next) (default k+1)."""
     w = _whitened(q_vel_e)
-    return linear((V(k), phi_vel * w), (V(k + 1), -w),
+    return linear((V(k), phi_vel * w), (V(k + 1 if k_next is None else k_next), -w),
                   rhs=-w @ (np.asarray(vel_j) - phi_vel * np.asarray(vel_i)),
                   sigmas=np.ones(3))
 

@@ -22,8 +22,8 @@ from memscal.io.records import LogMetadata
 
 @dataclass
 class CalibrationPrior:
-    mean: np.ndarray              # (24,) C
-    sigma: np.ndarray             # (24,)
+    mean: np.ndarray              # (25,) C: calibration and time offset (factors.C_NAMES)
+    sigma: np.ndarray             # (25,)
     gm_sigma: np.ndarray          # (6,) [accel m/s^2, gyro rad/s] steady-state drift sigma
     gm_a_accel: np.ndarray        # (3,) 1/s
     gm_a_gyro: np.ndarray         # (3,) 1/s
@@ -59,8 +59,11 @@ class CalibrationPrior:
                  cfg.default_matrix_sigma)
         a = sens(doc.accel if doc else None, cfg.default_accel_bias_sigma_m_s2,
                  cfg.default_matrix_sigma)
-        mean = np.concatenate([g[0], a[0], g[1].ravel(), a[1].ravel()])
-        sigma = np.concatenate([g[2], a[2], g[3].ravel(), a[3].ravel()])
+        # the time offset's residual on top of the declared one: zero mean; a prior broad
+        # enough for host-stamped logs, or held (a tiny sigma) when it is not estimated
+        tau_sigma = cfg.time_offset_sigma_s if cfg.estimate_time_offset else 1e-9
+        mean = np.concatenate([g[0], a[0], g[1].ravel(), a[1].ravel(), [0.0]])
+        sigma = np.concatenate([g[2], a[2], g[3].ravel(), a[3].ravel(), [tau_sigma]])
         sigma = np.maximum(sigma, 1e-12)   # an 'exact' prior still needs a finite sigma
 
         def gm(s: SensorCoefficients | None, sig_default):
@@ -82,4 +85,4 @@ class CalibrationPrior:
                    max(an, 1e-6), 1e-3, source, applied)
 
     def names(self) -> list[str]:
-        return list(fx.CAL_NAMES)
+        return list(fx.C_NAMES)

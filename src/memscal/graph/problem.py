@@ -10,7 +10,7 @@ acceleration ``2 omega_ie x v`` (``ac_b``, with the reference velocity) are remo
 MEMS increments before preintegration; normal gravity (which contains the centrifugal term)
 at each interval's midpoint is the preintegration's gravity vector.
 
-Public names: Keyframes, ReferenceAtKeyframes, select_keyframes, window, reference_at_keyframes,
+Public names: ReferenceAtKeyframes, fill_outages, window, reference_at_keyframes,
 earth_terms_in_body, reference_imu_for_mems, mems_pose_in_ecef, AttitudeErrors, at_rest,
 rotation_in_window.
 """
@@ -21,21 +21,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from memscal.errors import MemscalError
 from memscal.io.records import ImuSamples, LogMetadata, ReferenceNav
-from memscal.nav import earth, transform
+from memscal.nav import earth, increments, strapdown, transform
+from memscal.nav.epochs import outages
 from memscal.nav.interpolate import interpolate_reference
-
-
-@dataclass
-class Keyframes:
-    """Keyframe k sits at MEMS sample ``index[k]`` (time ``time_s[k]``); interval k covers
-    samples ``index[k]+1 .. index[k+1]``. ``valid[k]`` is False where the interval holds a
-    gap in the MEMS data."""
-
-    index: np.ndarray
-    time_s: np.ndarray
-    valid: np.ndarray
 
 
 @dataclass
@@ -63,33 +52,66 @@ class ReferenceAtKeyframes:
     c_en: np.ndarray
 
 
-def select_keyframes(mems_time_s: np.ndarray, nominal_dt_s: float, t_start: float,
-                     t_end: float, keyframe_dt_s: float,
-                     previous: Keyframes | None = None) -> Keyframes:
-    """Keyframes every keyframe_dt_s between t_start and t_end, snapped to MEMS samples.
-    With ``previous`` (keyframes chosen earlier from a shorter stream), those are kept and
-    only new ones are added, looking only at the new data (streaming stays O(N))."""
-    if previous is None and t_end - t_start < keyframe_dt_s:
-        raise MemscalError(f"MEMS and reference overlap for only {t_end - t_start:.2f} s; "
-                           f"the smoother needs at least one keyframe interval "
-                           f"({keyframe_dt_s} s)")
-    first = 0 if previous is None else round((previous.time_s[-1] - t_start)
-                                                 / keyframe_dt_s) + 1
-    last = int(np.floor((t_end - t_start) / keyframe_dt_s + 1e-9))
-    targets = t_start + np.arange(first, last + 1) * keyframe_dt_s
-    idx = np.searchsorted(mems_time_s, targets - 0.5 * nominal_dt_s, side="left")
-    idx = np.unique(np.clip(idx, 1, mems_time_s.size - 1))
-    if previous is not None:
-        idx = np.concatenate([previous.index, idx[idx > previous.index[-1]]])
-    lo = 0 if previous is None else previous.index[-1]
-    new_from = 0 if previous is None else previous.index.size - 1   # first new interval
-    seg = mems_time_s[lo:idx[-1] + 1]
-    gaps = np.diff(seg) > 2.5 * nominal_dt_s                        # gap before sample k+1
-    gap_cum = np.concatenate([[0], np.cumsum(gaps)])
-    rel = idx[new_from:] - lo
-    valid_new = gap_cum[rel[1:]] - gap_cum[rel[:-1]] == 0
-    valid = valid_new if previous is None else np.concatenate([previous.valid, valid_new])
-    return Keyframes(idx.astype(np.int64), mems_time_s[idx], valid)
+def fill_outages(ref: ReferenceNav, spacing_s: float, imus: list[tuple[ImuSamples, bool]],
+                 meta: LogMetadata) -> ReferenceNav:
+    """The reference window with its outages bridged by dead reckoning of an IMU, at its
+    samples: the first of ``imus`` ((samples, is_mems) pairs: the reference IMU, then the
+    MEMS corrected with the current coefficients) that covers the outage without a gap of
+    its own. Inside an outage, linear interpolation of attitude and velocity would put the
+    Earth rate into the wrong body axes (a turn during a 30 s outage: up to 10 deg/h) and
+    start the keyframes' poses far off. The filled samples are never observations: the
+    reference factors use only keyframes that sit on real reference samples."""
+    gaps = outages(ref.time_s, spacing_s)
+    q_mount = transform.euler_to_quat(*meta.mounting_rpy_rad)
+    arm = np.asarray(meta.lever_arm_m, float)
+    pieces = []
+    for t_a, t_b in gaps:
+        chosen = None
+        for imu, is_mems in imus:
+            # its samples inside the outage, plus one on each side: no gap of its own
+            i0 = int(np.searchsorted(imu.time_s, t_a, side="right"))
+            i1 = int(np.searchsorted(imu.time_s, t_b, side="left"))   # strictly inside
+            if i1 - i0 < 3 or i0 < 1 or i1 >= imu.time_s.size:
+                continue
+            t = imu.time_s[i0 - 1:i1 + 1]
+            if np.diff(t).max() <= increments.GAP_FACTOR * increments.sample_spacing(t):
+                chosen = (imu, is_mems)
+                break
+        if chosen is None:
+            continue
+        imu, imu_is_mems = chosen
+        k = int(np.searchsorted(ref.time_s, t_a))
+        q0, lat, lon, h = ref.quat_bn[k], ref.lat_rad[k], ref.lon_rad[k], ref.height_m[k]
+        if imu_is_mems:           # start at the MEMS sensor, in its axes
+            lat, lon, h = transform.ned_offset_to_geodetic(lat, lon, h,
+                                                           transform.quat_rotate(q0, arm))
+            q0 = transform.quat_mult(q0, q_mount)
+        # sample i0-1 is the coning 'previous sample' of the first step
+        sol = strapdown.integrate(
+            strapdown.NavState(t_a, float(lat), float(lon), float(h), ref.vel_ned_m_s[k], q0),
+            np.concatenate([[t_a], imu.time_s[i0:i1]]), imu.dtheta_rad[i0 - 1:i1],
+            imu.dvel_m_s[i0 - 1:i1], vertical="free")
+        q, la, lo, hh = sol.quat_bn[1:], sol.lat_rad[1:], sol.lon_rad[1:], sol.height_m[1:]
+        if imu_is_mems:           # back to the reference point and body
+            q = transform.quat_mult(q, transform.quat_conj(q_mount))
+            la, lo, hh = transform.ned_offset_to_geodetic(la, lo, hh,
+                                                          -transform.quat_rotate(q, arm))
+        pieces.append((sol.time_s[1:], la, lo, hh, sol.vel_ned_m_s[1:], q))
+    if not pieces:
+        return ref
+    t_all = np.concatenate([ref.time_s] + [p[0] for p in pieces])
+    order = np.argsort(t_all, kind="mergesort")
+
+    def cat(i, own):
+        return np.concatenate([own] + [p[i] for p in pieces])[order]
+
+    def sig(v):            # never used as observations: the neighbours' values
+        return None if v is None else np.stack(
+            [np.interp(t_all[order], ref.time_s, v[:, j]) for j in range(3)], -1)
+
+    return ReferenceNav(t_all[order], cat(1, ref.lat_rad), cat(2, ref.lon_rad),
+                        cat(3, ref.height_m), cat(4, ref.vel_ned_m_s), cat(5, ref.quat_bn),
+                        sig(ref.pos_sigma_m), sig(ref.vel_sigma_m_s), sig(ref.att_sigma_rad))
 
 
 def mems_pose_in_ecef(state: dict[str, np.ndarray], meta: LogMetadata):
@@ -251,34 +273,30 @@ def earth_terms_in_body(ref: ReferenceNav, meta: LogMetadata, mems_time_s: np.nd
 
 def reference_imu_for_mems(ref_imu: ImuSamples, ref: ReferenceNav, meta: LogMetadata,
                            kf_time_s: np.ndarray, att_err: AttitudeErrors | None = None):
-    """The reference IMU's samples around keyframes kf_time_s, as the MEMS sensor would
-    see them if it were perfect: rotated into MEMS axes, with the lever arm's
-    ``domega/dt x l + omega x (omega x l)`` added to the velocity increments, and Earth rate
-    and Coriolis removed as for the MEMS data. Returns (dtheta, dvel, dt, idx): increments
-    (n, 3), sample lengths (n,), and the sample index of each keyframe (sample 0 is only the
-    coning 'previous sample')."""
-    t_all = ref_imu.time_s
-    # the sample at (or just after) each keyframe instant; its own increment ends there.
-    # (Clipping this to >= 1 dropped the first interval's first sample when keyframe 0 sat
-    # on the first reference IMU sample: 10 ms, g * 0.01 s = 0.098 m/s of velocity.)
-    idx_all = np.searchsorted(t_all, kf_time_s - 1e-6, side="left")
-    idx_all = np.clip(idx_all, 0, t_all.size - 1)
-    a, b = int(idx_all[0]) - 1, int(idx_all[-1]) + 1
-    sl = slice(max(a, 0), b)
-    t = t_all[sl]
-    dth = ref_imu.dtheta_rad[sl].copy()
-    dv = ref_imu.dvel_m_s[sl].copy()
-    dt = np.empty(t.size)
-    dt[1:] = np.diff(t)
-    dt[0] = dt[1] if t.size > 1 else 1.0 / (meta.reference_imu_rate_hz or 100.0)
+    """The reference IMU's samples between keyframes kf_time_s, split at the keyframe
+    instants (memscal.nav.increments: each interval holds exactly its own motion, whatever
+    the phase of the two streams), as the MEMS sensor would see them if it were perfect:
+    rotated into MEMS axes, with the lever arm's ``domega/dt x l + omega x (omega x l)``
+    added to the velocity increments, and Earth rate and Coriolis removed as for the MEMS
+    data. Returns (dtheta, dvel, dt, idx, ok): increments (n, 3), sample lengths (n,), the
+    sample index of each keyframe (sample 0 is only the coning 'previous sample'), and per
+    interval whether the reference IMU covers it without a gap."""
+    spacing = increments.sample_spacing(ref_imu.time_s)
+    first_dt = 1.0 / meta.reference_imu_rate_hz if meta.reference_imu_rate_hz else spacing
+    sp = increments.split_at(ref_imu.time_s, ref_imu.dtheta_rad, ref_imu.dvel_m_s, first_dt,
+                             kf_time_s, increments.GAP_FACTOR * spacing)
+    t, dth, dv, dt = sp.time_s, sp.dtheta_rad, sp.dvel_m_s.copy(), sp.dt_s
     arm = np.asarray(meta.lever_arm_m, float)
     if np.any(arm != 0.0):
-        w = dth / dt[:, None]
-        dw = np.gradient(w, t, axis=0)
+        w = dth / np.maximum(dt, 1e-9)[:, None]
+        if dt[0] <= 0.0 and t.size > 1:
+            w[0] = w[1]
+        dw = np.gradient(w, t, axis=0) if t.size > 2 else np.zeros_like(w)
+        dw[~np.isfinite(dw)] = 0.0
         dv += (np.cross(dw, arm) + np.cross(w, np.cross(w, arm))) * dt[:, None]
-    c_mount_t = transform.euler_to_dcm(*meta.mounting_rpy_rad).T
-    dth = dth @ c_mount_t.T
-    dv = dv @ c_mount_t.T
+    c_mount = transform.euler_to_dcm(*meta.mounting_rpy_rad)
+    dth = dth @ c_mount                   # rows: C_mount^T x, reference body -> MEMS axes
+    dv = dv @ c_mount
     we_b, ac_b = earth_terms_in_body(ref, meta, t, att_err)
-    return (dth - we_b * dt[:, None], dv - ac_b * dt[:, None], dt,
-            (idx_all - sl.start).astype(np.int64))
+    return (dth - we_b * dt[:, None], dv - ac_b * dt[:, None], dt, sp.index,
+            ~sp.interval_has_gap())

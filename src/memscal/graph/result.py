@@ -14,12 +14,13 @@ import numpy as np
 from memscal.coefficients import CoefficientSet, GaussMarkov, SensorCoefficients
 from memscal.graph import factors as fx
 from memscal.identification import identify_gauss_markov
+from memscal.quality import assess, clock_warnings
 
 
 @dataclass
 class CalibrationResult:
     coefficients: CoefficientSet
-    calibration: np.ndarray          # (24,) C
+    calibration: np.ndarray          # (24,) the calibration part of C (factors.CAL_NAMES)
     covariance: np.ndarray           # (24, 24)
     prior_sigma: np.ndarray          # (24,)
     keyframe_time_s: np.ndarray      # (K+1,)
@@ -44,7 +45,7 @@ class CalibrationResult:
         kf_dt = smoother.cfg.keyframe_dt_s
         gm_g = identify_gauss_markov(drift[:, 3:], kf_dt)
         gm_a = identify_gauss_markov(drift[:, :3], kf_dt)
-        ratio = sig / prior.sigma
+        ratio = sig[:fx.CAL_DIM] / prior.sigma[:fx.CAL_DIM]
         residuals = _residuals(graph, est, kinds)
         meta = smoother.meta
         coeffs = CoefficientSet(
@@ -81,7 +82,7 @@ class CalibrationResult:
                                         "gyro": gm_g.to_json(), "accel": gm_a.to_json()},
             "residuals": residuals,
             "solver": {
-                "keyframes": int(smoother.kf.index.size), "keyframe_dt_s": kf_dt,
+                "keyframes": int(smoother.kf.size), "keyframe_dt_s": kf_dt,
                 "chunk_keyframes": cfg.chunk_keyframes, "isam2_chunks": len(smoother.partials),
                 "final_solver": cfg.final_solver, "outer_iterations": history,
                 "factors": len(kinds), "timings_s": dict(smoother.timings),
@@ -99,10 +100,14 @@ class CalibrationResult:
                 "order": "accel x, y, z (m/s^2), gyro x, y, z (rad/s)",
                 "note": "estimated only when the log has reference IMU increments"},
             "standstill": _standstill_report(smoother, graph, est),
+            "timing": _timing_report(smoother, m),
+            "time_offset": _time_offset_report(smoother, c, sig),
             "covariance": cov[:fx.CAL_DIM, :fx.CAL_DIM].tolist(),
             "covariance_order": list(fx.CAL_NAMES),
         }
-        return cls(coeffs, c, cov[:fx.CAL_DIM, :fx.CAL_DIM], prior.sigma, smoother.kf.time_s,
+        report["quality"] = assess(residuals, notes=report["timing"]["warnings"])
+        return cls(coeffs, c[:fx.CAL_DIM], cov[:fx.CAL_DIM, :fx.CAL_DIM],
+                   prior.sigma[:fx.CAL_DIM], smoother.kf.time_s,
                    drift, smoother.partials, report)
 
 
@@ -137,6 +142,41 @@ def _standstill_report(smoother, graph, est) -> dict:
             "note": "keyframes at rest share one pose up to a white jitter and have zero "
                     "velocity (SmootherConfig.standstill_*); an inconsistent stretch moved "
                     "more than that: calibrate again without --standstill"}
+
+
+def _time_offset_report(smoother, c: np.ndarray, sig: np.ndarray) -> dict:
+    """The MEMS-to-reference time offset: declared by the log, estimated on top of it."""
+    declared = smoother.meta.mems_time_offset_s
+    tau, s = float(c[fx.SL_TAU][0]), float(sig[fx.SL_TAU][0])
+    return {"declared_s": declared, "estimated_s": tau, "sigma_s": s,
+            "total_s": (declared or 0.0) + tau,
+            "estimated": smoother.cfg.estimate_time_offset,
+            "prior_sigma_s": float(smoother.prior.sigma[fx.SL_TAU][0]),
+            "meaning": "t_mems + total = t_reference for the same motion (the metadata's "
+                       "mems_time_offset_s convention)"}
+
+
+def _timing_report(smoother, m: dict) -> dict:
+    """What the clocks did to the IMU stamps, the reference outages (no factor bridges
+    them), and the keyframes and intervals left without reference, MEMS or reference IMU."""
+    from memscal.nav.epochs import outages
+
+    ref_t = smoother._ref.get().time_s
+    out = outages(ref_t, smoother._stream_spacing("reference", ref_t))
+    clocks = {k: c.report.to_json() for k, c in smoother.clocks.items()}
+    warnings = clock_warnings(clocks)
+    return {
+        "clocks": clocks,
+        "reference_outages_s": [[a, b] for a, b in out],
+        "reference_outage_seconds": float(sum(b - a for a, b in out)),
+        "keyframes_without_reference": int((~smoother.kf.on_reference).sum()),
+        "intervals_without_mems": int((~m["mems_ok"]).sum()),
+        "intervals_without_reference_imu": (int((~m["rimu_ok"]).sum()) if "rimu_ok" in m
+                                            else None),
+        "warnings": warnings,
+        "note": "keyframes sit on reference samples; inside an outage they have no "
+                "reference factors, and the reference's Gauss-Markov error model spans it",
+    }
 
 
 def _residuals(graph, est, kinds) -> dict:

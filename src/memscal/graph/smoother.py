@@ -9,10 +9,11 @@ Usage, streaming (what the service does)::
     for batch in ...: cal.add(mems=..., reference=..., reference_imu=...); cal.step()
     result = cal.finish()
 
-or at once: ``calibrate(log, config)``. ``solve_batch_lm`` solves the first linearization of
+or through memscal.graph.stream (``calibrate(log)``, ``calibrate_file(path)``), the one
+path every caller takes. ``solve_batch_lm`` solves the first linearization of
 the same graph with Levenberg-Marquardt, for verification against iSAM2.
 
-Public names: Smoother, PartialEstimate, calibrate, solve_batch_lm.
+Public names: Smoother, PartialEstimate, solve_batch_lm.
 """
 
 from __future__ import annotations
@@ -32,6 +33,9 @@ from memscal.graph._kernels import interval_subdeltas
 from memscal.graph.config import SmootherConfig
 from memscal.graph.prior import CalibrationPrior
 from memscal.io.records import CalibrationLog, ImuSamples, LogMetadata, ReferenceNav
+from memscal.io.timing import SampleClock
+from memscal.nav import increments
+from memscal.nav.epochs import Epochs, outages, select_epochs
 
 
 @dataclass
@@ -55,17 +59,16 @@ class _Lin:
     drift: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)))  # (K, 6) [acc, gyro]
     # the reference's attitude error as estimated: the Earth terms' body axes (final passes)
     att_err: problem.AttitudeErrors | None = None
+    tau: float = 0.0            # time offset applied to the MEMS stamps, s (fx.SL_TAU)
 
     def as_dict(self) -> dict:
-        return {"bg": self.bg, "ba": self.ba, "kg": self.kg, "ka": self.ka,
-                "tinv_g": np.linalg.inv(np.eye(3) + self.kg),
-                "tinv_a": np.linalg.inv(np.eye(3) + self.ka)}
+        return {"bg": self.bg, "ba": self.ba, "kg": self.kg, "ka": self.ka, "tau": self.tau}
 
     @classmethod
     def from_c(cls, c: np.ndarray, drift: np.ndarray,
                att_err: problem.AttitudeErrors | None = None) -> _Lin:
         return cls(c[fx.SL_BG].copy(), c[fx.SL_BA].copy(), c[fx.SL_KG].reshape(3, 3).copy(),
-                   c[fx.SL_KA].reshape(3, 3).copy(), drift, att_err)
+                   c[fx.SL_KA].reshape(3, 3).copy(), drift, att_err, float(c[fx.SL_TAU][0]))
 
 
 class _Buffer:
@@ -77,6 +80,7 @@ class _Buffer:
         self.n = 0
         self._view = None
         self.capacity_hint = 0
+        self.last_raw_time: float | None = None     # of the pieces given to Smoother.add
 
     def add(self, rec) -> None:
         if rec is None or len(rec) == 0:
@@ -110,6 +114,34 @@ class _Buffer:
         return self._view
 
 
+def _interval(m: dict, j: int) -> dict:
+    """Interval j's mean corrected specific force and rate and their rates of change."""
+    return {k: m[k][j] for k in ("u_a", "u_g", "du_a", "du_g")}
+
+
+def _interval_rows(m: dict) -> np.ndarray:
+    """(n, 12) rows [u_a, u_g, du_a, du_g] of the intervals in m."""
+    return np.hstack([m["u_a"], m["u_g"], m["du_a"], m["du_g"]])
+
+
+def _interval_of_row(row: np.ndarray) -> dict:
+    return {"u_a": row[0:3], "u_g": row[3:6], "du_a": row[6:9], "du_g": row[9:12]}
+
+
+def _check_increasing(name: str, rec, buf: _Buffer) -> None:
+    """Stream pieces must follow each other in time (the log validator reports the samples
+    of a file that do not; this guards the streaming interface)."""
+    if rec is None or len(rec) == 0:
+        return
+    t = rec.time_s
+    last = buf.last_raw_time
+    if (last is not None and t[0] <= last) or np.any(np.diff(t) <= 0):
+        at = t[0] if last is not None and t[0] <= last else t[1:][np.diff(t) <= 0][0]
+        raise MemscalError(f"{name} samples do not follow each other in time at t = {at:.6f} s "
+                           f"(a piece repeated or out of order)")
+    buf.last_raw_time = float(t[-1])
+
+
 class Smoother:
     """Streaming factor-graph calibration of one MEMS unit against the reference."""
 
@@ -123,17 +155,24 @@ class Smoother:
         self.progress = progress or (lambda phase, frac, est: None)
         self.expected_end_s = expected_end_s
         self._mems, self._ref, self._rimu = _Buffer(), _Buffer(), _Buffer()
+        # the one place where stamps are regularized and the MEMS clock offset is applied
+        self.clocks = {"mems": SampleClock(metadata.mems_rate_hz, metadata.mems_time_offset_s,
+                                           self.cfg.regularize_stamps, "MEMS")}
+        self._spacing: dict[str, float] = {}     # median sample spacing per stream, s
+        self._prev_ref: dict | None = None       # last keyframe on the reference (factors)
         self.lin = _Lin.from_c(self.prior.mean, np.zeros((0, 6)))
         self.isam = None
         self.k_done = 0            # intervals already in the graph
-        self.kf: problem.Keyframes | None = None
+        self.kf: Epochs | None = None
         self.timings: dict[str, float] = {"preintegration": 0.0, "isam2": 0.0, "final": 0.0}
         self.partials: list[PartialEstimate] = []
         self._t0 = None
-        self._u = np.zeros((0, 6))  # mean corrected [specific force, rate] per interval
+        # per interval: mean corrected [specific force, rate] and their rates of change
+        self._u = np.zeros((0, 12))
+        self._split_cache: dict = {}
         self._static_cache: dict = {}
         self._chunk_lins: list[tuple[int, int, _Lin]] = []
-        self._kf_all: problem.Keyframes | None = None
+        self._kf_all: Epochs | None = None
         self._chunks_done = 0
         self._run_of: dict[int, int] = {}   # keyframe at rest -> first keyframe of its stretch
         self._standstill_factors: dict[int, list[int]] = {}  # stretch -> indices in the graph
@@ -148,115 +187,185 @@ class Smoother:
 
     def add(self, mems: ImuSamples | None = None, reference: ReferenceNav | None = None,
             reference_imu: ImuSamples | None = None) -> None:
-        """Append consecutive pieces of the log (any of the three streams)."""
-        self._mems.add(mems)
+        """Append consecutive pieces of the log (any of the three streams), with their times
+        as logged: the IMU streams pass through their SampleClock (stamps regularized, the
+        MEMS clock offset of the metadata applied) on the way in."""
+        for name, rec, buf in (("MEMS", mems, self._mems), ("reference", reference, self._ref),
+                               ("reference IMU", reference_imu, self._rimu)):
+            _check_increasing(name, rec, buf)
+        self._mems.add(self.clocks["mems"].push(mems))
         self._ref.add(reference)
-        self._rimu.add(reference_imu)
+        if reference_imu is not None and len(reference_imu):
+            if "reference_imu" not in self.clocks:
+                rate = self.meta.reference_imu_rate_hz or 1.0 / increments.sample_spacing(
+                    reference_imu.time_s)
+                self.clocks["reference_imu"] = SampleClock(rate, 0.0, self.cfg.regularize_stamps,
+                                                           "reference IMU")
+            self._rimu.add(self.clocks["reference_imu"].push(reference_imu))
 
-    def _keyframes(self, final: bool) -> problem.Keyframes | None:
+    def _flush_clocks(self) -> None:
+        self._mems.add(self.clocks["mems"].flush())
+        if "reference_imu" in self.clocks:
+            self._rimu.add(self.clocks["reference_imu"].flush())
+
+    def _stream_spacing(self, name: str, time_s: np.ndarray) -> float:
+        """Median spacing of a stream, measured once from its first samples."""
+        if name not in self._spacing:
+            self._spacing[name] = increments.sample_spacing(time_s[:20000])
+        return self._spacing[name]
+
+    def _keyframes(self, final: bool) -> Epochs | None:
         mems, ref = self._mems.get(), self._ref.get()
-        if mems is None or ref is None or len(mems) < 3 or len(ref) < 2:
+        if mems is None or ref is None or len(mems) < 8 or len(ref) < 2:
+            return None
+        rimu = self._rimu.get() if self.cfg.use_increments else None
+        if rimu is not None and len(rimu) < 8:
             return None
         if self._t0 is None:
-            # keyframes on reference sample instants: interpolating the reference attitude
-            # between samples 10 ms apart errs by ~ dt^2/8 |domega/dt| (4e-6 rad in a turn),
-            # as large as the reference's own error change over one second
+            # keyframes on reference sample instants: the reference factors use its samples
+            # as they are (slerp between samples 10 ms apart errs by ~ dt^2/8 |domega/dt|,
+            # 4e-6 rad in a turn, as much as the reference's own error change in a second)
             t_first = max(mems.time_s[0], ref.time_s[0])
-            rimu = self._rimu.get()
-            if rimu is not None and self.cfg.use_increments:
-                t_first = max(t_first, rimu.time_s[0])    # its first increment ends there
+            if rimu is not None:
+                t_first = max(t_first, rimu.time_s[0])
             j = min(int(np.searchsorted(ref.time_s, t_first - 1e-9)), len(ref) - 1)
             self._t0 = float(ref.time_s[j])
         t_end = min(mems.time_s[-1], ref.time_s[-1])
-        rimu = self._rimu.get()
-        if rimu is not None and self.cfg.use_increments:
+        if rimu is not None:
             t_end = min(t_end, rimu.time_s[-1])
         if not final:
             t_end -= 2.0 * self.cfg.keyframe_dt_s       # leave room for interpolation
         if t_end - self._t0 < self.cfg.keyframe_dt_s:
             return None
-        self._kf_all = problem.select_keyframes(mems.time_s, 1.0 / self.meta.mems_rate_hz,
-                                                self._t0, t_end, self.cfg.keyframe_dt_s,
-                                                previous=self._kf_all)
+        spacing = self._stream_spacing("reference", ref.time_s)
+        self._kf_all = select_epochs(ref.time_s, spacing, self._t0, t_end,
+                                                self.cfg.keyframe_dt_s, previous=self._kf_all)
         return self._kf_all
 
     # ------------------------------------------------------------ measurements per chunk
-    def _static(self, kf: problem.Keyframes, lo: int, hi: int) -> dict:
+    def _static(self, kf: Epochs, lo: int, hi: int) -> dict:
         """What intervals lo..hi-1 need that does not depend on the calibration estimate:
-        sample lengths, the reference at the keyframes (and, on first use, the Earth terms
-        and reference IMU increments in the reference's body axes, see _earth_inputs).
-        Cached (the relinearization passes reuse it)."""
+        the MEMS samples split at the keyframe instants (memscal.nav.increments), the
+        reference window with its outages bridged by dead reckoning (for the Earth terms and
+        the starting poses only), the reference at the keyframes (and, on first use, the
+        Earth terms and reference IMU increments in the reference's body axes, see
+        _earth_inputs). Cached (the relinearization passes reuse it)."""
         key = (lo, hi)
         if key in self._static_cache:
             return self._static_cache[key]
-        mems, ref, meta = self._mems.get(), self._ref.get(), self.meta
-        s0, s1 = int(kf.index[lo]), int(kf.index[hi]) + 1
-        t = mems.time_s[s0:s1]
-        dt = np.empty(t.size)
-        dt[1:] = np.diff(t)
-        dt[0] = (mems.time_s[s0] - mems.time_s[s0 - 1]) if s0 > 0 else 1.0 / meta.mems_rate_hz
-        rel = (kf.index[lo:hi + 1] - s0).astype(np.int64)
-        we_kf, _ = problem.earth_terms_in_body(ref, meta, t[rel])
+        mems, meta, cfg = self._mems.get(), self.meta, self.cfg
         times = kf.time_s[lo:hi + 1]
-        # body rate relative to Earth at each keyframe instant (the samples within +-10 ms),
-        # for the lever-arm velocity omega x l
-        a = np.clip(kf.index[lo:hi + 1] - 2, 0, len(mems) - 1)
-        b = np.clip(kf.index[lo:hi + 1] + 2, 0, len(mems) - 1)
-        th = np.cumsum(mems.dtheta_rad[max(a[0] - 1, 0):b[-1] + 1], axis=0)
-        off = max(a[0] - 1, 0)
-        span = (mems.time_s[b] - mems.time_s[a])[:, None]
-        rate_b = (th[b - off] - th[a - off]) / np.maximum(span, 1e-9) - we_kf
-        cfg = self.cfg
+        dt_m = self._stream_spacing("mems", mems.time_s)
+        first_dt = 1.0 / meta.mems_rate_hz
+        gap_dt = increments.GAP_FACTOR * dt_m
+        ref_w = self._bridged_reference(times)
+        # body rate relative to Earth at each keyframe instant (+-10 ms), for omega x l
+        a, b = np.searchsorted(mems.time_s, [times[0] - 0.1, times[-1] + 0.1])
+        a = max(int(a) - 1, 0)
+        rate_ib = increments.rate_at(mems.time_s[a:b + 1], mems.dtheta_rad[a:b + 1],
+                                     (mems.time_s[a] - mems.time_s[a - 1]) if a > 0
+                                     else first_dt, times, 0.01, gap_dt)
+        we_kf, _ = problem.earth_terms_in_body(ref_w, meta, times)
+        rate_b = rate_ib - we_kf
+        on_ref = kf.on_reference[lo:hi + 1]
         rest = np.zeros(times.size, bool)
         if cfg.use_standstill:
             rimu = self._rimu.get()
             turned = (None if rimu is None else problem.rotation_in_window(
-                rimu, ref, meta, times, cfg.standstill_margin_s))
-            rest = problem.at_rest(ref, times, cfg.standstill_speed_m_s,
-                                   cfg.standstill_margin_s, cfg.standstill_max_turn_rad,
-                                   turned, cfg.standstill_max_rotation_rad)
-        out = {"s0": s0, "s1": s1, "dt": dt, "rel": rel, "times": times, "rest": rest,
-               "ref": problem.reference_at_keyframes(ref, meta, times, cfg, rate_b)}
+                rimu, ref_w, meta, times, cfg.standstill_margin_s))
+            rest = on_ref & problem.at_rest(ref_w, times, cfg.standstill_speed_m_s,
+                                            cfg.standstill_margin_s,
+                                            cfg.standstill_max_turn_rad, turned,
+                                            cfg.standstill_max_rotation_rad)
+        out = {"times": times, "rest": rest, "on_ref": on_ref, "ref_w": ref_w,
+               "ref": problem.reference_at_keyframes(ref_w, meta, times, cfg, rate_b)}
         self._static_cache[key] = out
         return out
 
-    def _earth_inputs(self, st: dict, att_err: problem.AttitudeErrors | None) -> dict:
-        """Per MEMS sample the Earth rate and Coriolis terms in body axes ('we_b', 'ac_b'),
-        and the reference IMU's pseudo-samples, in the body axes of the reference attitude
-        (att_err None: computed once, kept with the static inputs) or of the estimate."""
-        if att_err is None and "earth" in st:
-            return st["earth"]
-        t = self._mems.get().time_s[st["s0"]:st["s1"]]
-        we_b, ac_b = problem.earth_terms_in_body(self._ref.get(), self.meta, t, att_err)
-        out = {"we_b": we_b, "ac_b": ac_b, **self._reference_imu(st["times"], att_err)}
-        if att_err is None:
-            st["earth"] = out
+    def _split(self, st: dict, key: tuple[int, int], tau: float) -> dict:
+        """The MEMS samples, their stamps moved by the time offset ``tau`` (s), split at the
+        keyframe instants (memscal.nav.increments), with the Earth terms per sample in the
+        reference's body axes. The latest per chunk is kept (each pass moves tau)."""
+        got = self._split_cache.get(key)
+        if got is not None and got["tau"] == tau:
+            return got
+        mems = self._mems.get()
+        gap_dt = increments.GAP_FACTOR * self._stream_spacing("mems", mems.time_s)
+        split = increments.split_at(mems.time_s + tau, mems.dtheta_rad, mems.dvel_m_s,
+                                    1.0 / self.meta.mems_rate_hz, st["times"], gap_dt)
+        out = {"tau": tau, "split": split, "mems_ok": ~split.interval_has_gap()}
+        self._split_cache[key] = out
         return out
 
-    def _reference_imu(self, times: np.ndarray,
-                       att_err: problem.AttitudeErrors | None = None) -> dict:
-        """The reference IMU preintegrated per interval between keyframe ``times``, as the
-        MEMS would see it: pseudo-samples {'rimu_w', 'rimu_a', 'rimu_dt'} (none without a
-        reference IMU)."""
+    def _bridged_reference(self, times: np.ndarray) -> ReferenceNav:
+        """The reference around keyframe ``times`` with its outages filled by dead
+        reckoning of the reference IMU, else of the MEMS corrected with the estimate so far
+        (problem.fill_outages)."""
+        ref = problem.window(self._ref.get(), times[0] - 3.0, times[-1] + 3.0)
+        spacing = self._stream_spacing("reference", self._ref.get().time_s)
+        if not outages(ref.time_s, spacing):
+            return ref
+        raw = self._mems.get()
+        a, b = np.searchsorted(raw.time_s, [times[0] - 4.0, times[-1] + 4.0])
+        a = max(int(a), 1)
+        lin = self.lin
+        dt = np.diff(raw.time_s[a - 1:b])[:, None]
+        mems = ImuSamples(raw.time_s[a:b] + lin.tau,
+                          (raw.dtheta_rad[a:b] - lin.bg * dt) @ np.linalg.inv(np.eye(3)
+                                                                              + lin.kg).T,
+                          (raw.dvel_m_s[a:b] - lin.ba * dt) @ np.linalg.inv(np.eye(3)
+                                                                            + lin.ka).T)
         rimu = self._rimu.get()
-        if rimu is None:
+        imus = ([] if rimu is None else [(rimu, False)]) + [(mems, True)]
+        return problem.fill_outages(ref, spacing, imus, self.meta)
+
+    def _earth_inputs(self, st: dict, sp: dict, att_err: problem.AttitudeErrors | None
+                      ) -> dict:
+        """Per MEMS sample (of the split ``sp``) the Earth rate and Coriolis terms in body
+        axes ('we_b', 'ac_b'), and the reference IMU's pseudo-samples, in the body axes of
+        the reference attitude (att_err None: computed once, kept with the static inputs
+        ``st`` and the split) or of the estimate."""
+        if att_err is None and "earth" in sp:
+            return sp["earth"]
+        we_b, ac_b = problem.earth_terms_in_body(st["ref_w"], self.meta, sp["split"].time_s,
+                                                 att_err)
+        if att_err is None and "rimu" in st:
+            rimu = st["rimu"]
+        else:
+            rimu = self._reference_imu(st["times"], st["ref_w"], att_err)
+            if att_err is None:
+                st["rimu"] = rimu
+        out = {"we_b": we_b, "ac_b": ac_b, **rimu}
+        if att_err is None:
+            sp["earth"] = out
+        return out
+
+    def _reference_imu(self, times: np.ndarray, ref_w: ReferenceNav,
+                       att_err: problem.AttitudeErrors | None = None) -> dict:
+        """The reference IMU preintegrated over exactly each interval between keyframe
+        ``times``, as the MEMS would see it: pseudo-samples {'rimu_w', 'rimu_a', 'rimu_dt'}
+        and 'rimu_ok' (it covers the interval without a gap); none without a reference
+        IMU."""
+        rimu = self._rimu.get()
+        if rimu is None or not self.cfg.use_increments:
             return {}
-        dth_r, dv_r, dt_r, idx_r = problem.reference_imu_for_mems(rimu, self._ref.get(),
-                                                                  self.meta, times, att_err)
+        dth_r, dv_r, dt_r, idx_r, ok = problem.reference_imu_for_mems(rimu, ref_w, self.meta,
+                                                                      times, att_err)
         n_sub = max(1, min(self.cfg.imu_substeps, int(np.min(np.diff(idx_r)))))
         th_s, v_s, p_s, dt_s = interval_subdeltas(dth_r, dv_r, dt_r, idx_r, n_sub)
         w, a, dt = fx.pseudo_samples(th_s, v_s, p_s, dt_s)
-        return {"rimu_w": w, "rimu_a": a, "rimu_dt": dt}
+        return {"rimu_w": w, "rimu_a": a, "rimu_dt": dt, "rimu_ok": ok}
 
-    def _measurements(self, kf: problem.Keyframes, lo: int, hi: int, lin: _Lin) -> dict:
+    def _measurements(self, kf: Epochs, lo: int, hi: int, lin: _Lin) -> dict:
         """Everything the factors of intervals lo..hi-1 need, under corrections lin: the
         corrected MEMS data preintegrated exactly per interval."""
         t_start = time.perf_counter()
         st = self._static(kf, lo, hi)
-        mems = self._mems.get()
-        s0, s1, dt, rel = st["s0"], st["s1"], st["dt"], st["rel"]
+        entry = self._split(st, (lo, hi), lin.tau)
+        sp = entry["split"]
+        rel, dt = sp.index, sp.dt_s
         if lin.drift.shape[0] >= hi:
-            # drift estimate per sample (sample s0, the coning 'previous', takes interval lo)
+            # drift estimate per sample (sample 0, the coning 'previous', takes interval lo)
             drift = np.repeat(lin.drift[lo:hi], np.diff(rel), axis=0)
             drift = np.vstack([drift[:1], drift])
             bg = lin.bg + drift[:, 3:]
@@ -265,17 +374,25 @@ class Smoother:
             bg, ba = lin.bg, lin.ba
         tinv_g = np.linalg.inv(np.eye(3) + lin.kg)
         tinv_a = np.linalg.inv(np.eye(3) + lin.ka)
-        dth = (mems.dtheta_rad[s0:s1] - bg * dt[:, None]) @ tinv_g.T
-        dv = (mems.dvel_m_s[s0:s1] - ba * dt[:, None]) @ tinv_a.T
+        dth = (sp.dtheta_rad - bg * dt[:, None]) @ tinv_g.T
+        dv = (sp.dvel_m_s - ba * dt[:, None]) @ tinv_a.T
         cs_th = np.cumsum(dth, axis=0)
         cs_dv = np.cumsum(dv, axis=0)
         theta_c = cs_th[rel[1:]] - cs_th[rel[:-1]]
         vel_c = cs_dv[rel[1:]] - cs_dv[rel[:-1]]
         n_sub = max(1, min(self.cfg.imu_substeps, int(np.min(np.diff(rel)))))
-        earth = self._earth_inputs(st, lin.att_err)
+        earth = self._earth_inputs(st, entry, lin.att_err)
         we_b, ac_b = earth["we_b"], earth["ac_b"]
-        out = {k: v for k, v in st.items() if k != "earth"}
+        out = {k: v for k, v in st.items() if k != "rimu"}
+        out.update({"split": sp, "rel": rel, "mems_ok": entry["mems_ok"]})
         out.update({k: v for k, v in earth.items() if k.startswith("rimu_")})
+        # rates of change across each interval (corrected data, +-10 ms at its ends): what
+        # a time offset of the stamps turns into an apparent bias
+        gap_dt = increments.GAP_FACTOR * self._stream_spacing("mems", sp.time_s)
+        ends = sp.time_s[rel]
+        first = max(sp.dt_s[0], 1e-9)
+        w_ends = increments.rate_at(sp.time_s, dth, first, ends, 0.01, gap_dt)
+        f_ends = increments.rate_at(sp.time_s, dv, first, ends, 0.01, gap_dt)
         th_s, v_s, p_s, dt_s = interval_subdeltas(dth - we_b * dt[:, None],
                                                   dv - ac_b * dt[:, None], dt, rel, n_sub)
         phi, dvel, dpos, dtime = th_s[:, -1], v_s[:, -1], p_s[:, -1], dt_s.sum(axis=1)
@@ -283,12 +400,14 @@ class Smoother:
         out.update({"phi": phi, "dvel": dvel, "dpos": dpos, "dt": dtime,
                     "w_sub": w_sub, "a_sub": a_sub, "dt_sub": dt_sub,
                     "u_g": theta_c / dtime[:, None], "u_a": vel_c / dtime[:, None],
+                    "du_g": np.diff(w_ends, axis=0) / dtime[:, None],
+                    "du_a": np.diff(f_ends, axis=0) / dtime[:, None],
                     "theta_c": theta_c, "vel_c": vel_c})
         self.timings["preintegration"] += time.perf_counter() - t_start
         return out
 
     # --------------------------------------------------------------------------- factors
-    def _factors(self, kf: problem.Keyframes, lo: int, hi: int, lin: _Lin, m: dict,
+    def _factors(self, kf: Epochs, lo: int, hi: int, lin: _Lin, m: dict,
                  first: bool, u_prev: np.ndarray | None, d_all: np.ndarray,
                  init: gtsam.Values | None = None, lin_prev: _Lin | None = None):
         """Factors and initial values for keyframes lo..hi (intervals lo..hi-1); with
@@ -310,68 +429,25 @@ class Smoother:
         n_kf = hi - lo + 1
         start = 0 if first else 1        # keyframe lo already exists unless first
         has_rimu = "rimu_w" in m
-        use_att = cfg.attitude_used(has_rimu and cfg.use_increments)
-        gm_ref = cfg.reference_error_model == "gauss_markov" and (has_rimu or
-                                                                  cfg.use_increments)
-        tau_att, tau_vel, tau_pos = (cfg.reference_att_tau_s, cfg.reference_vel_tau_s,
-                                     cfg.reference_pos_tau_s)
-        kdt = cfg.keyframe_dt_s
         for j in range(start, n_kf):
             k = lo + j
             if init is None:
                 values.insert(fx.X(k), gtsam.Pose3(gtsam.Rot3(refk.rot_eb[j]), refk.pos_e[j]))
                 values.insert(fx.V(k), refk.vel_e[j])
-            if gm_ref and k > 0:
-                continue              # the differenced factors below carry keyframe k
-            # stationary prior of the first keyframe, or (inflated model) every keyframe
-            f_att = 1.0 if gm_ref else max(1.0, tau_att / kdt)
-            f_pos = 1.0 if gm_ref else max(1.0, tau_pos / kdt)
-            f_vel = 1.0 if gm_ref else max(1.0, tau_vel / kdt)
-            if use_att or cfg.use_position:
-                att = refk.att_cov_b[j] * f_att if use_att else np.eye(3) * 1e4
-                pos = refk.pos_cov_b[j] * f_pos if cfg.use_position else np.eye(3) * 1e12
-                add(fx.pose_prior(k, refk.rot_eb[j], refk.pos_e[j], att, pos), "reference_pose")
-            if cfg.use_velocity:
-                add(fx.velocity_prior(k, refk.vel_e[j], refk.vel_cov_e[j] * f_vel),
-                    "reference_velocity")
+        self._reference_factors(lo, start, n_kf, m, first, init, add)
         self._standstill(lo, start, n_kf, m, values, first, init is not None, add)
-        if gm_ref:
-            def xhat(j):
-                if init is not None and init.exists(fx.X(lo + j)):
-                    return init.atPose3(fx.X(lo + j))
-                return gtsam.Pose3(gtsam.Rot3(refk.rot_eb[j]), refk.pos_e[j])
-
-            for j in range(n_kf - 1):
-                k = lo + j
-                dt = m["dt"][j]
-                pa, pp, pv = (np.exp(-dt / tau_att), np.exp(-dt / tau_pos),
-                              np.exp(-dt / tau_vel))
-                # plus the white floors of the differenced (two-sample) observation
-                fa, fp, fv = (2.0 * cfg.reference_att_floor_rad**2,
-                              2.0 * cfg.reference_pos_floor_m**2,
-                              2.0 * cfg.reference_vel_floor_m_s**2)
-                if use_att or cfg.use_position:
-                    add(fx.reference_pose_gm_factor(
-                        k, xhat(j), xhat(j + 1), refk.rot_eb[j], refk.pos_e[j],
-                        refk.rot_eb[j + 1], refk.pos_e[j + 1], pa, pp,
-                        (1.0 - pa**2) * refk.att_cov_e[j + 1] + np.eye(3) * fa,
-                        (1.0 - pp**2) * refk.pos_cov_e[j + 1] + np.eye(3) * fp,
-                        use_att, cfg.use_position), "reference_pose")
-                if cfg.use_velocity:
-                    add(fx.reference_velocity_gm_factor(
-                        k, refk.vel_e[j], refk.vel_e[j + 1], pv,
-                        (1.0 - pv**2) * refk.vel_cov_e[j + 1] + np.eye(3) * fv),
-                        "reference_velocity")
         if first:
             if init is None:
                 values.insert(fx.C_KEY, pr.mean.copy())
             add(fx.calibration_prior(pr.mean, pr.sigma), "calibration_prior")
-            if has_rimu and cfg.use_increments:
+            if has_rimu:
                 if init is None or not values.exists(fx.RB_KEY):
                     values.insert(fx.RB_KEY, gtsam.imuBias.ConstantBias())
                 add(fx.reference_bias_prior(cfg.reference_accel_bias_sigma_m_s2,
                                             cfg.reference_gyro_bias_sigma_rad_s),
                     "reference_imu_bias_prior")
+        gm_ref = self._gauss_markov_reference()
+
         def rel(tau, dt):
             return 2.0 * dt / tau / max(1.0, tau / cfg.keyframe_dt_s)
 
@@ -381,11 +457,11 @@ class Smoother:
                 values.insert(fx.B(k), gtsam.imuBias.ConstantBias())
             else:
                 values.update(fx.B(k), gtsam.imuBias.ConstantBias())
-            u = (m["u_a"][j], m["u_g"][j])
+            u = _interval(m, j)
             if k == 0:
                 add(fx.drift_prior_factor(k, ld, pr.gm_sigma, u, d_all[k]), "drift")
             else:
-                up = (u_prev[0], u_prev[1]) if j == 0 else (m["u_a"][j - 1], m["u_g"][j - 1])
+                up = u_prev if j == 0 else _interval(m, j - 1)
                 dtm = 0.5 * (m["dt"][j] + (m["dt"][j - 1] if j > 0 else m["dt"][j]))
                 phi_a = np.exp(-pr.gm_a_accel * dtm)
                 phi_g = np.exp(-pr.gm_a_gyro * dtm)
@@ -395,7 +471,7 @@ class Smoother:
                                            d_all[k]), "drift")
             u_prev = u
             dt = m["dt"][j]
-            if kf.valid[k]:
+            if m["mems_ok"][j]:
                 add(fx.imu_factor(k, m["w_sub"][j], m["a_sub"][j], m["dt_sub"][j],
                                   refk.gravity_e[j], pr.gyro_noise, pr.accel_noise,
                                   pr.integration_sigma), "imu")
@@ -404,27 +480,99 @@ class Smoother:
             if has_rimu:
                 # also across a gap in the MEMS data: without the reference attitude it is
                 # what carries the rotation from keyframe k to k+1 there
-                add(fx.reference_imu_factor(k, m["rimu_w"][j], m["rimu_a"][j],
-                                            m["rimu_dt"][j], refk.gravity_e[j],
-                                            cfg.reference_gyro_noise_rad_sqrt_s,
-                                            cfg.reference_accel_noise_m_s_sqrt_s,
-                                            pr.integration_sigma), "increments")
-            elif not gm_ref and kf.valid[k]:
+                if m["rimu_ok"][j]:
+                    add(fx.reference_imu_factor(k, m["rimu_w"][j], m["rimu_a"][j],
+                                                m["rimu_dt"][j], refk.gravity_e[j],
+                                                cfg.reference_gyro_noise_rad_sqrt_s,
+                                                cfg.reference_accel_noise_m_s_sqrt_s,
+                                                pr.integration_sigma), "increments")
+            elif (not gm_ref and m["mems_ok"][j] and m["on_ref"][j]
+                  and m["on_ref"][j + 1]):
                 # derived from the reference attitude and velocity: relative error of a
                 # Gauss-Markov error with correlation time tau over dt (the covariances
                 # at hand are inflated by tau / keyframe_dt)
                 add(fx.relative_pose_factor(k, refk.rot_eb[j], refk.pos_e[j],
                                             refk.rot_eb[j + 1], refk.pos_e[j + 1],
-                                            refk.att_cov_b[j] * rel(tau_att, dt)
+                                            refk.att_cov_b[j] * rel(cfg.reference_att_tau_s, dt)
                                             + np.eye(3) * 1e-14,
-                                            refk.pos_cov_b[j] * rel(tau_pos, dt)
+                                            refk.pos_cov_b[j] * rel(cfg.reference_pos_tau_s, dt)
                                             + np.eye(3) * 1e-8),
                     "increments")
                 add(fx.velocity_change_factor(k, refk.vel_e[j + 1] - refk.vel_e[j],
-                                              refk.vel_cov_e[j] * rel(tau_vel, dt)
+                                              refk.vel_cov_e[j] * rel(cfg.reference_vel_tau_s,
+                                                                      dt)
                                               + np.eye(3) * 1e-10),
                     "increments")
         return graph, values, kinds, u_prev
+
+    def _gauss_markov_reference(self) -> bool:
+        """Differenced Gauss-Markov reference factors; without the increment information
+        (``use_increments`` off) only absolute, inflated ones remain."""
+        return self.cfg.reference_error_model == "gauss_markov" and self.cfg.use_increments
+
+    def _reference_factors(self, lo: int, start: int, n_kf: int, m: dict, first: bool,
+                           init: gtsam.Values | None, add) -> None:
+        """The reference's attitude, position and velocity at the keyframes of this chunk
+        that sit on reference samples. Gauss-Markov model: the first such keyframe of the
+        log gets the stationary prior, every later one the differenced factor from the
+        previous one (over the time between them, so an outage is spanned by the error
+        model, never by interpolated data). Inflated model: an absolute factor each."""
+        cfg, refk = self.cfg, m["ref"]
+        use_att = cfg.attitude_used("rimu_w" in m)
+        gm_ref = self._gauss_markov_reference()
+        kdt = cfg.keyframe_dt_s
+        if first:
+            self._prev_ref = None
+        prev = self._prev_ref
+        for j in range(start, n_kf):
+            if not m["on_ref"][j]:
+                continue
+            k = lo + j
+            here = {"k": k, "t": float(m["times"][j]), "rot": refk.rot_eb[j],
+                    "pos": refk.pos_e[j], "vel": refk.vel_e[j]}
+            if gm_ref and prev is not None:
+                dt = here["t"] - prev["t"]
+                pa, pp, pv = (np.exp(-dt / cfg.reference_att_tau_s),
+                              np.exp(-dt / cfg.reference_pos_tau_s),
+                              np.exp(-dt / cfg.reference_vel_tau_s))
+                # plus the white floors of the differenced (two-sample) observation
+                fa, fp, fv = (2.0 * cfg.reference_att_floor_rad**2,
+                              2.0 * cfg.reference_pos_floor_m**2,
+                              2.0 * cfg.reference_vel_floor_m_s**2)
+
+                def xhat(d):
+                    key = fx.X(d["k"])
+                    if init is not None and init.exists(key):
+                        return init.atPose3(key)
+                    return gtsam.Pose3(gtsam.Rot3(d["rot"]), d["pos"])
+
+                if use_att or cfg.use_position:
+                    add(fx.reference_pose_gm_factor(
+                        prev["k"], xhat(prev), xhat(here), prev["rot"], prev["pos"],
+                        here["rot"], here["pos"], pa, pp,
+                        (1.0 - pa**2) * refk.att_cov_e[j] + np.eye(3) * fa,
+                        (1.0 - pp**2) * refk.pos_cov_e[j] + np.eye(3) * fp,
+                        use_att, cfg.use_position, k_next=k), "reference_pose")
+                if cfg.use_velocity:
+                    add(fx.reference_velocity_gm_factor(
+                        prev["k"], prev["vel"], here["vel"], pv,
+                        (1.0 - pv**2) * refk.vel_cov_e[j] + np.eye(3) * fv, k_next=k),
+                        "reference_velocity")
+            else:
+                # stationary prior of the first keyframe, or (inflated model) every keyframe
+                f_att = 1.0 if gm_ref else max(1.0, cfg.reference_att_tau_s / kdt)
+                f_pos = 1.0 if gm_ref else max(1.0, cfg.reference_pos_tau_s / kdt)
+                f_vel = 1.0 if gm_ref else max(1.0, cfg.reference_vel_tau_s / kdt)
+                if use_att or cfg.use_position:
+                    att = refk.att_cov_b[j] * f_att if use_att else np.eye(3) * 1e4
+                    pos = refk.pos_cov_b[j] * f_pos if cfg.use_position else np.eye(3) * 1e12
+                    add(fx.pose_prior(k, refk.rot_eb[j], refk.pos_e[j], att, pos),
+                        "reference_pose")
+                if cfg.use_velocity:
+                    add(fx.velocity_prior(k, refk.vel_e[j], refk.vel_cov_e[j] * f_vel),
+                        "reference_velocity")
+            prev = here
+        self._prev_ref = prev
 
     def _standstill(self, lo: int, start: int, n_kf: int, m: dict, values: gtsam.Values,
                     first: bool, rebuilt: bool, add) -> None:
@@ -464,7 +612,7 @@ class Smoother:
         kf = self._keyframes(final)
         if kf is None:
             return None
-        n_int = kf.index.size - 1
+        n_int = kf.size - 1
         if self.isam is None:
             # QR: Cholesky meets indeterminate systems (information spans 1e-2 .. 1e16).
             # No relinearization while streaming: the linear factors are exact and the
@@ -491,9 +639,9 @@ class Smoother:
                 self.lin = _Lin.from_c(last, np.zeros((0, 6)))
             m = self._measurements(kf, lo, hi, self.lin)
             self._chunk_lins.append((lo, hi, self.lin))
-            self._u = np.vstack([self._u[:lo], np.hstack([m["u_a"], m["u_g"]])])
+            self._u = np.vstack([self._u[:lo], _interval_rows(m)])
             d_all = np.zeros((hi, 6))
-            u_prev = None if lo == 0 else (self._u[lo - 1, :3], self._u[lo - 1, 3:])
+            u_prev = None if lo == 0 else _interval_of_row(self._u[lo - 1])
             graph, values, kinds, _ = self._factors(kf, lo, hi, self.lin, m, lo == 0, u_prev,
                                                     d_all, lin_prev=lin_prev)
             t0 = time.perf_counter()
@@ -521,7 +669,7 @@ class Smoother:
     def _full_graph(self, lin: _Lin, init: gtsam.Values | None = None):
         """The whole graph under corrections lin (one linearization of the data)."""
         kf = self.kf
-        n_int = kf.index.size - 1
+        n_int = kf.size - 1
         m = self._measurements(kf, 0, n_int, lin)
         graph, values, kinds, _ = self._factors(kf, 0, n_int, lin, m, True, None,
                                                 lin.drift if lin.drift.shape[0] == n_int
@@ -559,29 +707,34 @@ class Smoother:
         return est, covariance
 
     def _drift_series(self, est, lins: list[tuple[int, int, _Lin]]) -> np.ndarray:
-        """d(k) = (I + K^) B(k) - (b - b^) - (K - K^) u(k) + d^(k) per interval, (K, 6)
-        [accel, gyro], with the corrections (lo, hi, lin) each interval was built with."""
+        """d(k) = (I + K^) B(k) - (b - b^) - (K - K^) u(k) - (tau - tau^) (I + K^) du(k)
+        + d^(k) per interval, (K, 6) [accel, gyro], with the corrections (lo, hi, lin) each
+        interval was built with."""
         c = est.atVector(fx.C_KEY)
         n_int = self._u.shape[0]
         bias = np.array([est.atConstantBias(fx.B(k)).vector() for k in range(n_int)])
         ka, kg = c[fx.SL_KA].reshape(3, 3), c[fx.SL_KG].reshape(3, 3)
         out = np.empty((n_int, 6))
+        tau = float(c[fx.SL_TAU][0])
         for lo, hi, lin in lins:
             d_old = lin.drift[lo:hi] if lin.drift.shape[0] >= hi else np.zeros((hi - lo, 6))
             b, u = bias[lo:hi], self._u[lo:hi]
-            out[lo:hi, :3] = (b[:, :3] @ (np.eye(3) + lin.ka).T - (c[fx.SL_BA] - lin.ba)
-                              - u[:, :3] @ (ka - lin.ka).T + d_old[:, :3])
-            out[lo:hi, 3:] = (b[:, 3:] @ (np.eye(3) + lin.kg).T - (c[fx.SL_BG] - lin.bg)
-                              - u[:, 3:] @ (kg - lin.kg).T + d_old[:, 3:])
+            t_a, t_g = np.eye(3) + lin.ka, np.eye(3) + lin.kg
+            out[lo:hi, :3] = (b[:, :3] @ t_a.T - (c[fx.SL_BA] - lin.ba)
+                              - u[:, 0:3] @ (ka - lin.ka).T
+                              - (tau - lin.tau) * u[:, 6:9] @ t_a.T + d_old[:, :3])
+            out[lo:hi, 3:] = (b[:, 3:] @ t_g.T - (c[fx.SL_BG] - lin.bg)
+                              - u[:, 3:6] @ (kg - lin.kg).T
+                              - (tau - lin.tau) * u[:, 9:12] @ t_g.T + d_old[:, 3:])
         return out
 
     def _attitude_errors(self, est) -> problem.AttitudeErrors:
         """The reference's attitude error at every keyframe under estimate ``est``:
         Log(R_ref R^T) (an ECEF rotation vector, rad) in NED axes."""
         kf = self.kf
-        refk = self._static(kf, 0, kf.index.size - 1)["ref"]
-        eps = np.zeros((kf.index.size, 3))
-        for k in range(kf.index.size):
+        refk = self._static(kf, 0, kf.size - 1)["ref"]
+        eps = np.zeros((kf.size, 3))
+        for k in range(kf.size):
             if est.exists(fx.X(k)):
                 r = est.atPose3(fx.X(k)).rotation().matrix()
                 eps[k] = gtsam.Rot3.Logmap(gtsam.Rot3(refk.rot_eb[k] @ r.T))
@@ -592,12 +745,13 @@ class Smoother:
         """Process the rest of the data, then relinearize fully; returns CalibrationResult."""
         from memscal.graph.result import CalibrationResult
 
+        self._flush_clocks()
         self.step(final=True)
         if self.isam is None or self.kf is None:
             raise MemscalError("not enough overlapping MEMS and reference data to calibrate")
         t0 = time.perf_counter()
         est = self.isam.calculateEstimate()
-        n_int = self.kf.index.size - 1
+        n_int = self.kf.size - 1
         drift = self._drift_series(est, self._chunk_lins)
         history = []
         sigma = np.sqrt(np.diag(self.isam.marginalCovariance(fx.C_KEY)))
@@ -607,6 +761,7 @@ class Smoother:
         self.isam = None
         self._static_cache = {k: v for k, v in self._static_cache.items()
                               if k == (0, n_int)}
+        self._split_cache = {}
         lin = _Lin.from_c(c_lin, drift, self._attitude_errors(est))
         for it in range(max(1, self.cfg.outer_iterations)):
             # start from the previous poses, velocities and calibration
@@ -618,7 +773,7 @@ class Smoother:
                             "error": graph.error(est)})
             self.progress("relinearizing", 0.8 + 0.2 * (it + 1) / self.cfg.outer_iterations,
                           PartialEstimate(float(self.kf.time_s[-1]), n_int + 1, c, sigma))
-            self._u = np.hstack([m["u_a"], m["u_g"]])
+            self._u = _interval_rows(m)
             lin = _Lin.from_c(c, self._drift_series(est, [(0, n_int, lin)]),
                               self._attitude_errors(est))
             c_lin = c
@@ -630,42 +785,14 @@ class Smoother:
         return CalibrationResult.build(self, est, cov, graph, kinds, m, lin, history, rb_cov)
 
 
-def calibrate(log: CalibrationLog, config: SmootherConfig | None = None,
-              factory: CoefficientSet | None = None, progress=None):
-    """Calibrate from a whole log, fed to the smoother in chunks as a stream would be."""
-    cfg = config or SmootherConfig()
-    log = log.on_reference_clock()
-    cal = Smoother(log.metadata, cfg, factory, progress,
-                   expected_end_s=float(min(log.mems.time_s[-1], log.reference.time_s[-1])))
-    step_s = cfg.chunk_keyframes * cfg.keyframe_dt_s
-    t = log.mems.time_s
-    t_lo = t[0]
-    rimu = log.reference_imu if cfg.use_increments else None
-    while t_lo <= t[-1]:
-        t_hi = t_lo + step_s
-        sl = slice(*np.searchsorted(t, [t_lo, t_hi], side="left"))
-        rs = slice(*np.searchsorted(log.reference.time_s, [t_lo, t_hi], side="left"))
-        ri = None
-        if rimu is not None:
-            ri = rimu.slice(*np.searchsorted(rimu.time_s, [t_lo, t_hi], side="left"))
-        cal.add(log.mems.slice(sl.start, sl.stop), _slice_ref(log.reference, rs), ri)
-        cal.step()
-        t_lo = t_hi
-    return cal.finish()
-
-
-def _slice_ref(r: ReferenceNav, sl: slice) -> ReferenceNav:
-    return ReferenceNav(**{k: (None if v is None else v[sl]) for k, v in r.__dict__.items()})
-
-
 def solve_batch_lm(log: CalibrationLog, config: SmootherConfig | None = None,
                    factory: CoefficientSet | None = None):
     """Levenberg-Marquardt on the first linearization of the same graph that the streaming
     iSAM2 pass builds (no re-preintegration). Returns (C estimate, C covariance)."""
     cfg = config or SmootherConfig()
-    log = log.on_reference_clock()
     cal = Smoother(log.metadata, cfg, factory)
     cal.add(log.mems, log.reference, log.reference_imu if cfg.use_increments else None)
+    cal._flush_clocks()
     cal.kf = cal._keyframes(final=True)
     graph, values, _, _ = cal._full_graph(cal.lin)
     saved = cfg.final_solver

@@ -212,15 +212,28 @@ class CalibrationLog:
     reference_imu: ImuSamples | None = None
     gnss: GnssFixes | None = None
 
-    def on_reference_clock(self) -> CalibrationLog:
-        """This log with its MEMS times on the reference's clock: ``mems.time_s +
-        metadata.mems_time_offset_s`` (docs/capture.md). The copy's metadata says offset 0,
-        so a second call changes nothing; without an offset the log itself is returned."""
-        off = self.metadata.mems_time_offset_s
-        if not off:
+    def on_reference_clock(self, regularize: bool = True) -> CalibrationLog:
+        """This log with its IMU times on the reference's clock (memscal.io.timing): the
+        stamps regularized against the sample counter where they jitter, and
+        ``metadata.mems_time_offset_s`` added to the MEMS times. The copy's metadata says
+        offset 0 and ``extra["clock"]`` holds what was done, so a second call changes
+        nothing; a log with nothing to do is returned itself."""
+        from memscal.io.timing import on_clock
+
+        if "clock" in self.metadata.extra:
             return self
-        m = self.mems
-        mems = ImuSamples(m.time_s + float(off), m.dtheta_rad, m.dvel_m_s, m.temperature_c,
-                          m.counter)
-        return replace(self, metadata=replace(self.metadata, mems_time_offset_s=0.0),
-                       mems=mems)
+        meta = self.metadata
+        mems, rep = on_clock(self.mems, meta.mems_rate_hz, meta.mems_time_offset_s, regularize,
+                             "MEMS")
+        reports = {"mems": rep.to_json()}
+        rimu = self.reference_imu
+        if rimu is not None and len(rimu) > 1:
+            rate = meta.reference_imu_rate_hz or 1.0 / float(np.median(np.diff(rimu.time_s)))
+            rimu, rrep = on_clock(rimu, rate, 0.0, regularize, "reference IMU")
+            reports["reference_imu"] = rrep.to_json()
+        if mems is self.mems and rimu is self.reference_imu:
+            return self
+        extra = dict(meta.extra)
+        extra["clock"] = reports
+        return replace(self, metadata=replace(meta, mems_time_offset_s=0.0, extra=extra),
+                       mems=mems, reference_imu=rimu)

@@ -8,7 +8,11 @@ out of range), ``warning`` (usable with care: gaps, partial overlap, counter jum
 that was not closed) or ``info``. Every message names the channel, the field and the time.
 
 Checks and thresholds:
-    gaps             time step > 2.5 nominal periods (declared rate, else the measured one)
+    gaps             time step > 2.5 nominal periods (declared rate, else the measured one);
+                     for the reference these are outages, which no estimator bridges
+    stamps           IMU stamps scattering about the sample clock by > 1 us: info where the
+                     estimators regularize them (sample counter, or unambiguous periods),
+                     warning where they cannot (memscal.io.timing)
     rate             measured median rate more than 2 % from the metadata rate
     deg/s for rad/s  while turning (reference attitude rotates > 0.05 rad in a second), the
                      IMU's rotation over each second divided by the reference's: median 20..150
@@ -231,6 +235,27 @@ class _TopicCheck:
                 self._units(t, d, period)
         if self.counters:
             self._counter(t, np.concatenate(self.counters))
+        if self.dtheta and np.all(d > 0):
+            self._stamps(t, period)
+
+    def _stamps(self, t: np.ndarray, period: float | None) -> None:
+        """How the stamps scatter about the sample clock, and what the estimators do about
+        it (memscal.io.timing)."""
+        from memscal.io import timing
+
+        k = int(np.searchsorted(t, t[0] + timing.DECIDE_S))
+        if self.counters:
+            c = np.concatenate(self.counters)
+            a = timing.assess_stamps(t[:k], timing.unwrap_counter(c[:k]), "counter")
+        elif period:
+            a = timing.assess_stamps(t[:k], timing.number_by_stamps(t[:k], period), "stamps")
+        else:
+            return
+        if a.jitter_rms_s is None or a.jitter_rms_s < timing.REGULAR_JITTER_S:
+            return
+        severity = "info" if a.mode == "fit" else "warning"
+        self._add(severity, "time_s", float(t[0]),
+                  f"{a.note} (calibrate, ekf, compare and navigate)")
 
     def _time_order(self, t: np.ndarray, d: np.ndarray) -> None:
         for mask, what in ((d < 0, "goes backwards"), (d == 0, "repeats (duplicated time)")):
@@ -266,8 +291,10 @@ class _TopicCheck:
         report.gaps = [Gap(float(t[k]), float(d[k])) for k in idx[:_SHOW]]
         if idx.size:
             shown = ", ".join(f"{g.length_s:.3f} s at {g.start_s:.3f} s" for g in report.gaps)
+            what = ("outages (no estimator uses reference data across them)"
+                    if self.topic == S.TOPIC_REFERENCE else "gaps")
             self._add("warning", "time_s", float(t[idx[0]]),
-                      f"{idx.size} gaps longer than {GAP_PERIODS} nominal periods "
+                      f"{idx.size} {what} longer than {GAP_PERIODS} nominal periods "
                       f"({GAP_PERIODS * period * 1e3:.1f} ms), {float(d[idx].sum()):.3f} s in "
                       f"total; first: {shown}")
 

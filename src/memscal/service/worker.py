@@ -36,7 +36,8 @@ RECYCLE_RSS_BYTES = 800 << 20
 #: Job options that map onto SmootherConfig fields, with their types.
 SMOOTHER_OPTIONS = {"keyframe_dt_s": float, "chunk_keyframes": int, "use_increments": bool,
                     "use_attitude": bool, "use_velocity": bool, "use_position": bool,
-                    "use_standstill": bool, "final_solver": str}
+                    "use_standstill": bool, "final_solver": str,
+                    "estimate_time_offset": bool, "regularize_stamps": bool}
 
 
 def smoother_config(options: dict):
@@ -85,11 +86,11 @@ def run_job(spec: dict) -> dict:
     report = _Reporter(float(spec.get("progress_interval_s", 0.5)))
     factory = (CoefficientSet.from_json(options["factory"], "option 'factory'")
                if options.get("factory") else None)
-    report("reading log", 0.0)
-    log = read_log(spec["log_path"])
     t0 = time.perf_counter()
     compare_path = None
     if spec["kind"] == "compare":
+        report("reading log", 0.0)
+        log = read_log(spec["log_path"])
         from memscal.compare import read_user_estimates, run_comparison, save_document
 
         truth = (CoefficientSet.from_json(options["truth"], "option 'truth'")
@@ -106,9 +107,10 @@ def run_job(spec: dict) -> dict:
         compare_path = out / "compare.json"
         save_document(cmp.document, compare_path)
     else:
-        from memscal.graph import calibrate
+        from memscal.graph import calibrate_file
 
-        result = calibrate(log, smoother_config(options), factory=factory, progress=report)
+        result = calibrate_file(spec["log_path"], smoother_config(options), factory=factory,
+                                progress=report)
     coeffs = result.coefficients
     coeffs.unit_serial = spec["unit"]
     coeffs.report = dict(result.report)

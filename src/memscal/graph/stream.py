@@ -1,0 +1,112 @@
+"""The one path of a calibration: record batches of a log, from a file or from memory, fed
+to the Smoother as they come, which puts the IMU streams on the reference clock
+(memscal.io.timing: stamps regularized, the MEMS clock offset applied) and solves chunk by
+chunk. ``memscal calibrate``, the service worker, ``compare`` and ``pipeline`` all come
+here.
+
+Public names: calibrate, calibrate_file.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable
+
+import numpy as np
+
+from memscal.coefficients import CoefficientSet
+from memscal.graph.config import SmootherConfig
+from memscal.graph.smoother import Smoother
+from memscal.io.records import CalibrationLog, LogMetadata
+
+#: MEMS batches between two iSAM2 steps (a batch of the log writer is ~5 s at 200 Hz).
+STEP_EVERY_BATCHES = 20
+
+
+def _run(meta: LogMetadata, batches: Iterable[tuple[str, object]], cfg: SmootherConfig,
+         factory: CoefficientSet | None, progress, expected_end_s: float | None,
+         counts: dict[str, int] | None = None):
+    """Feed ("mems" | "reference" | "reference_imu", record) batches to a Smoother;
+    ("step", None) adds the complete chunks to iSAM2."""
+    cal = Smoother(meta, cfg, factory, progress, expected_end_s=expected_end_s)
+    if counts:
+        cal.reserve(counts.get("mems", 0), counts.get("reference", 0),
+                    counts.get("reference_imu", 0))
+    for kind, rec in batches:
+        if kind == "step":
+            cal.step()
+        elif kind == "mems":
+            cal.add(mems=rec)
+        elif kind == "reference":
+            cal.add(reference=rec)
+        elif kind == "reference_imu" and cfg.use_increments:
+            cal.add(reference_imu=rec)
+    return cal.finish()
+
+
+def calibrate(log: CalibrationLog, config: SmootherConfig | None = None,
+              factory: CoefficientSet | None = None, progress=None):
+    """Calibrate a log held in memory: its streams are fed in time slices of one chunk,
+    as a file's batches would be."""
+    cfg = config or SmootherConfig()
+    step_s = cfg.chunk_keyframes * cfg.keyframe_dt_s
+    streams = {"mems": log.mems, "reference": log.reference,
+               "reference_imu": log.reference_imu}
+
+    def batches():
+        present = {k: r for k, r in streams.items() if r is not None and len(r)}
+        t0 = min(r.time_s[0] for r in present.values())
+        t1 = max(r.time_s[-1] for r in present.values())
+        # one array of edges: consecutive slices share each edge exactly
+        edges = t0 + step_s * np.arange(int(np.ceil((t1 - t0) / step_s)) + 2)
+        cuts = {k: np.searchsorted(r.time_s, edges, side="left") for k, r in present.items()}
+        for i in range(edges.size - 1):
+            for kind, rec in present.items():
+                a, b = cuts[kind][i], cuts[kind][i + 1]
+                if b > a:
+                    yield kind, _slice(rec, a, b)
+            yield "step", None
+
+    end = float(min(log.mems.time_s[-1], log.reference.time_s[-1]))
+    return _run(log.metadata, batches(), cfg, factory, progress, end)
+
+
+def calibrate_file(path: str | os.PathLike, config: SmootherConfig | None = None,
+                   factory: CoefficientSet | None = None, noise=None, progress=None):
+    """Calibrate a log file, streaming it (memory holds the smoother's inputs, not the
+    file). ``noise``: a noise model (memscal.noise.model.load_noise) whose densities and
+    drift models replace the prior's."""
+    from memscal.io import schemas as S
+    from memscal.io.reader import LogReader
+
+    cfg = config or SmootherConfig()
+    reader = LogReader(path)
+    chans = {c.topic: c for c in reader.channels()}
+    meta = reader.metadata
+    if noise is not None:
+        from memscal.noise.model import with_noise_prior
+
+        factory, meta = with_noise_prior(factory, meta, noise)
+    kinds = {S.TOPIC_MEMS: "mems", S.TOPIC_REFERENCE: "reference",
+             S.TOPIC_REFERENCE_IMU: "reference_imu"}
+    topics = [t for t in kinds if t in chans and (t != S.TOPIC_REFERENCE_IMU
+                                                  or cfg.use_increments)]
+    counts = {kinds[t]: (chans[t].samples or 0) for t in topics}
+    mems_ch = chans.get(S.TOPIC_MEMS)
+    end = mems_ch.last_time_s if mems_ch is not None else None
+
+    def batches():
+        n = 0
+        for topic, rec in reader.iter_batches(topics):
+            yield kinds[topic], rec
+            n += topic == S.TOPIC_MEMS
+            if n % STEP_EVERY_BATCHES == 0 and topic == S.TOPIC_MEMS:
+                yield "step", None
+
+    return _run(meta, batches(), cfg, factory, progress, end, counts)
+
+
+def _slice(rec, a: int, b: int):
+    if hasattr(rec, "slice"):
+        return rec.slice(a, b)
+    return type(rec)(**{k: (None if v is None else v[a:b]) for k, v in rec.__dict__.items()})

@@ -1,0 +1,133 @@
+"""Whether the data contradict a result's sigmas: the chi-square of each observation family
+against its dimension, and a verdict that every result carries (``report["quality"]``).
+
+A result's sigmas are a promise only if its observations scatter as the model says. Per
+family (the smoother's factor kinds, the filter's observation types), ``chi2 / dim`` is the
+whitened squared residual per dimension at the solution (smoother) or the mean normalized
+innovation squared of the accepted updates (filter). Under a true model it is at most 1 (a
+family whose residuals absorb estimated states -- the IMU, drift and increment factors --
+sits well below 1), so:
+
+- ``fail``: a family above FAIL_CHI2_PER_DIM (its errors are at least 1.7x what the model
+  assumes: the sigmas are not to be trusted);
+- ``warn``: a family above WARN_CHI2_PER_DIM, or above its chi-square 99.9 % point where it
+  has few dimensions; a reference family below PESSIMISTIC_CHI2_PER_DIM (the reference
+  reports larger errors than it has: sigmas pessimistic); more than GATE_WARN_FRACTION of
+  a filter observation type rejected by its gate;
+- ``pass`` otherwise.
+
+Reasons name the family, its value and the usual causes. Public names: the thresholds,
+assess, clock_warnings, summary_lines.
+"""
+
+from __future__ import annotations
+
+import math
+
+#: chi2 per dimension above which a family says the model is wrong (errors >= 1.7x).
+FAIL_CHI2_PER_DIM = 3.0
+#: chi2 per dimension above which a family is flagged (errors >= 1.2x the model's).
+WARN_CHI2_PER_DIM = 1.5
+#: chi2 per dimension of a reference family below which its sigmas look pessimistic.
+PESSIMISTIC_CHI2_PER_DIM = 0.3
+#: Fraction of a filter observation type's scalars rejected by the gate that is flagged.
+GATE_WARN_FRACTION = 0.01
+#: Families with fewer dimensions are judged by their chi-square 99.9 % point.
+MIN_DIM = 100
+
+REFERENCE_FAMILIES = ("reference_pose", "reference_velocity", "position", "velocity")
+
+_CAUSES = {
+    "reference_pose": "the reference's position/attitude errors are larger or less "
+                      "correlated than modelled (reported sigmas, correlation times), or a "
+                      "time offset or lever arm is wrong",
+    "reference_velocity": "the reference's velocity errors are larger or less correlated "
+                          "than modelled, or a time offset or lever arm is wrong",
+    "position": "the reference's position errors are larger or less correlated than "
+                "modelled, or a time offset or lever arm is wrong",
+    "velocity": "the reference's velocity errors are larger or less correlated than "
+                "modelled, or a time offset or lever arm is wrong",
+    "imu": "the MEMS noise or drift model is too optimistic, or the axes/units are wrong",
+    "increments": "the MEMS and reference IMUs disagree more than their noise: time "
+                  "offset, lever arm, mounting or axis mapping",
+    "theta": "the angle increments disagree more than modelled: time offset, mounting, "
+             "axis mapping, or the reference attitude's error model",
+    "va": "the velocity increments disagree more than modelled: time offset, lever arm, "
+          "axis mapping",
+    "calibration_prior": "the estimate sits far outside its prior (a wrong factory file, "
+                         "or a unit worse than its data sheet)",
+    "reference_imu_bias_prior": "the reference IMU's bias is outside its navigation-grade "
+                                "prior",
+    "drift": "the drift (Gauss-Markov) model is too tight",
+    "standstill": "the car moved while taken as standing",
+}
+
+
+def _chi2_999(dim: int) -> float:
+    """chi-square 99.9 % point (Wilson-Hilferty)."""
+    z = 3.090232
+    return dim * (1.0 - 2.0 / (9.0 * dim) + z * math.sqrt(2.0 / (9.0 * dim))) ** 3
+
+
+def assess(families: dict[str, dict], gating: dict[str, dict] | None = None,
+           notes: list[str] | None = None) -> dict:
+    """The quality block. families: {name: {"chi2": float, "dim": int}}; gating (filter):
+    {name: {"accepted": n, "rejected": n}}; notes: warnings found elsewhere (outages,
+    clock), each making the verdict at least ``warn``."""
+    reasons: list[str] = []
+    level = 0
+    per_dim = {}
+    for name, f in families.items():
+        dim = int(f.get("dim", 0))
+        if dim <= 0:
+            continue
+        r = float(f["chi2"]) / dim
+        per_dim[name] = r
+        cause = _CAUSES.get(name, "")
+        if r > FAIL_CHI2_PER_DIM and dim >= 3:
+            level = 2
+            reasons.append(f"{name}: chi2/dim {r:.2f} > {FAIL_CHI2_PER_DIM:g} ({cause})")
+        elif r > WARN_CHI2_PER_DIM or (dim < MIN_DIM and float(f["chi2"]) > _chi2_999(dim)):
+            level = max(level, 1)
+            reasons.append(f"{name}: chi2/dim {r:.2f} above what its {dim} dimensions allow "
+                           f"({cause})")
+        elif name in REFERENCE_FAMILIES and r < PESSIMISTIC_CHI2_PER_DIM and dim >= MIN_DIM:
+            level = max(level, 1)
+            reasons.append(f"{name}: chi2/dim {r:.2f} < {PESSIMISTIC_CHI2_PER_DIM:g}: the "
+                           "reference's errors are smaller than its sigmas say; the result's "
+                           "sigmas are pessimistic")
+    for name, g in (gating or {}).items():
+        n = g.get("accepted", 0) + g.get("rejected", 0)
+        if n and g.get("rejected", 0) / n > GATE_WARN_FRACTION:
+            level = max(level, 1)
+            reasons.append(f"{name}: the gate rejected {g['rejected']} of {n} scalars "
+                           f"({100.0 * g['rejected'] / n:.1f} %)")
+    for note in notes or []:
+        level = max(level, 1)
+        reasons.append(note)
+    return {"verdict": ("pass", "warn", "fail")[level], "reasons": reasons,
+            "chi2_per_dim": per_dim,
+            "thresholds": {"fail_chi2_per_dim": FAIL_CHI2_PER_DIM,
+                           "warn_chi2_per_dim": WARN_CHI2_PER_DIM,
+                           "pessimistic_chi2_per_dim": PESSIMISTIC_CHI2_PER_DIM,
+                           "gate_warn_fraction": GATE_WARN_FRACTION},
+            "explanation": "chi2/dim per observation family at the solution; at most 1 "
+                           "under a true model (families that absorb estimated states sit "
+                           "below 1). fail: the sigmas are not to be trusted."}
+
+
+def clock_warnings(clocks: dict[str, dict]) -> list[str]:
+    """Warnings of the stream clocks (memscal.io.timing reports): stamps that jitter by more
+    than 10 us and could not be regularized."""
+    return [f"{c['stream']} stamps: {c['note']}" for c in clocks.values()
+            if c["note"] and not c["regularized"] and (c["jitter_rms_s"] or 0.0) > 1e-5]
+
+
+def summary_lines(quality: dict) -> list[str]:
+    """Lines for a command's output: the verdict, chi2/dim per family, the reasons."""
+    fams = ", ".join(f"{k} {v:.2f}" for k, v in quality["chi2_per_dim"].items())
+    out = [f"fit: {quality['verdict'].upper()} (chi2/dim: {fams})"]
+    out += [f"  {r}" for r in quality["reasons"]]
+    if quality["verdict"] == "fail":
+        out.append("  the data contradict this model: the sigmas above are NOT reliable")
+    return out
