@@ -19,7 +19,9 @@ class SmootherConfig:
     up to ``outer_iterations`` re-preintegrations of the whole log with the current
     coefficients follow (the final full relinearization), ending when a pass moved no
     calibration variable by more than ``convergence_sigma`` of its sigma. Convergence is
-    quadratic: on a 1-hour drive the first pass moved 0.049 sigma and the next 5e-5 sigma.
+    quadratic, each pass leaving ~0.02 x (its move)^2: on a 1-hour drive the first pass
+    moved 0.049 sigma and the next 5e-5 sigma, on a 12-minute one 0.10 and 2e-4 sigma; a
+    pass that moved 0.3 sigma leaves its result ~0.002 sigma from the fixed point.
 
     Reference factors: the reference's errors are first-order Gauss-Markov with its reported
     sigmas (else the ``default_*`` values) and correlation times ``reference_pos/vel/att_
@@ -63,7 +65,7 @@ class SmootherConfig:
     relinearize_chunks: bool = True     # preintegrate each chunk with the estimate so far
     imu_substeps: int = 10              # pseudo-samples per interval fed to gtsam
     outer_iterations: int = 3
-    convergence_sigma: float = 0.1
+    convergence_sigma: float = 0.3
     final_solver: str = "isam2"         # "isam2" (batch, QR) or "lm" (Levenberg-Marquardt)
     use_attitude: bool | None = None    # None: only without reference IMU increments
     use_velocity: bool = True

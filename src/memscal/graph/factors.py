@@ -23,13 +23,10 @@ JacobianFactor in a LinearContainerFactor. The paper's increment observations
 ``Theta_MEMS - Theta_ref = B_g dt`` and ``Va_MEMS - Va_ref = B_a dt`` are linear in B(k).
 
 Public names: X, V, B, C_KEY, RB_KEY, CAL_DIM, C_DIM, CAL_NAMES, C_NAMES, SL_TAU,
-pseudo_samples, imu_factor,
-gauss_markov_factor,
-drift_prior_factor, reference_imu_factor, reference_bias_prior, pose_prior,
-reference_pose_gm_factor,
-reference_velocity_gm_factor, velocity_prior, relative_pose_factor,
-velocity_change_factor, calibration_prior, linear, S, standstill_pose_factor,
-standstill_velocity_factor.
+pseudo_samples, imu_factor, drift_factors, reference_imu_factor, whitening,
+reference_bias_prior, pose_prior, reference_pose_gm_factor, reference_velocity_gm_factor,
+velocity_prior, relative_pose_factor, velocity_change_factor, calibration_prior, linear, S,
+standstill_pose_factor, standstill_velocity_factor.
 """
 
 from __future__ import annotations
@@ -156,63 +153,73 @@ def imu_factor(k: int, omegas, accs, dts, gravity_e, gyro_noise: float, accel_no
     return gtsam.ImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k), pim)
 
 
-def _drift_rows(lin: dict, lin_prev: dict, phi_a, phi_g, iv: dict, iv_prev: dict | None):
-    """Blocks of d(k) - phi d(k-1) in terms of B(k), B(k-1), C (rows: accel, gyro), and the
-    constant part, from ``d = (I + K^) B - (b - b^) - (K - K^) u - (tau - tau^) (I + K^) du
-    + d^``. lin/lin_prev: the corrections each interval was built with {'ba', 'bg', 'ka',
-    'kg', 'tau'}; iv/iv_prev: the intervals' mean corrected specific force and rate
-    {'u_a', 'u_g'} (m/s^2, rad/s) and their rates of change {'du_a', 'du_g'} (per s: the
-    change from the interval's start to its end over its length), which a time offset
-    ``tau`` of the MEMS stamps turns into an apparent bias. iv_prev None: the first
-    interval of a chain (no previous term)."""
+def drift_factors(k0: int, lin: dict, lin_prev: dict, phi_a, phi_g, q_sigma, iv: dict,
+                  iv_prev: dict | None, d, d_prev) -> list:
+    """The drift factors of intervals k0 .. k0+n-1, blocks computed for all at once.
+
+    Each is the Gauss-Markov step ``d(k) - phi d(k-1) = q`` written through the variables,
+    with ``d = (I + K^) B - (b - b^) - (K - K^) u - (tau - tau^) (I + K^) du + d^``: an
+    exact linear factor on B(k), B(k-1), C. Interval 0 of a chain (k = 0) instead gets the
+    stationary prior ``d(0) ~ N(0, q_sigma)`` (its phi rows are zero). lin/lin_prev: the
+    corrections the intervals' data were built with {'ba', 'bg', 'ka', 'kg', 'tau'} (lin_prev
+    for the previous interval of the first one); phi_a, phi_g (n, 3); q_sigma (n, 6); iv: the
+    intervals' mean corrected specific force and rate {'u_a', 'u_g'} (n, 3) and their rates
+    of change {'du_a', 'du_g'} (per s: a time offset tau of the stamps turns them into an
+    apparent bias); iv_prev: the same of the interval before k0 (None if k0 = 0); d, d_prev
+    (n, 6): the drift estimates removed from each interval and from its predecessor."""
+    n = phi_a.shape[0]
     eye = np.eye(3)
+
+    def shifted(name):
+        first = np.zeros(3) if iv_prev is None else iv_prev[name]
+        return np.vstack([first[None, :], iv[name][:-1]])
+
     t_a, t_g = eye + lin["ka"], eye + lin["kg"]
+    tp_a = np.repeat((eye + lin["ka"])[None], n, axis=0)
+    tp_g = np.repeat((eye + lin["kg"])[None], n, axis=0)
+    tp_a[0], tp_g[0] = eye + lin_prev["ka"], eye + lin_prev["kg"]
+    prev = {k: np.repeat(np.asarray(lin[k], float)[None], n, axis=0) for k in
+            ("ba", "bg", "ka", "kg")}
+    for k in prev:
+        prev[k][0] = lin_prev[k]
+    tau_prev = np.full(n, float(lin["tau"]))
+    tau_prev[0] = lin_prev["tau"]
+    up = {k: shifted(k) for k in ("u_a", "u_g", "du_a", "du_g")}
     a_next = np.zeros((6, 6))
-    a_next[:3, :3] = t_a
-    a_next[3:, 3:] = t_g
-    a_prev = np.zeros((6, 6))
-    a_c = np.zeros((6, C_DIM))
+    a_next[:3, :3], a_next[3:, 3:] = t_a, t_g
+    a_prev = np.zeros((n, 6, 6))
+    a_prev[:, :3, :3] = -phi_a[:, :, None] * tp_a
+    a_prev[:, 3:, 3:] = -phi_g[:, :, None] * tp_g
+    a_c = np.zeros((n, 6, C_DIM))
     r = np.arange(3)
-    zero = np.zeros(3)
-    pa = phi_a if iv_prev is not None else zero
-    pg = phi_g if iv_prev is not None else zero
-    ivp = iv_prev or {k: zero for k in ("u_a", "u_g", "du_a", "du_g")}
-    tp_a, tp_g = eye + lin_prev["ka"], eye + lin_prev["kg"]
-    a_prev[:3, :3] = -pa[:, None] * tp_a
-    a_prev[3:, 3:] = -pg[:, None] * tp_g
-    a_c[r, SL_BA.start + r] = -(1.0 - pa)
-    a_c[3 + r, SL_BG.start + r] = -(1.0 - pg)
+    a_c[:, r, SL_BA.start + r] = -(1.0 - phi_a)
+    a_c[:, 3 + r, SL_BG.start + r] = -(1.0 - phi_g)
     for i in range(3):
-        a_c[i, SL_KA.start + 3 * i: SL_KA.start + 3 * i + 3] = -(iv["u_a"] - pa[i] * ivp["u_a"])
-        a_c[3 + i, SL_KG.start + 3 * i: SL_KG.start + 3 * i + 3] = -(iv["u_g"]
-                                                                      - pg[i] * ivp["u_g"])
-    v_a, vp_a = t_a @ iv["du_a"], tp_a @ ivp["du_a"]
-    v_g, vp_g = t_g @ iv["du_g"], tp_g @ ivp["du_g"]
-    a_c[:3, SL_TAU.start] = -(v_a - pa * vp_a)
-    a_c[3:, SL_TAU.start] = -(v_g - pg * vp_g)
-    const_a = (lin["ba"] - pa * lin_prev["ba"] + lin["ka"] @ iv["u_a"]
-               - pa * (lin_prev["ka"] @ ivp["u_a"]) + lin["tau"] * v_a
-               - pa * lin_prev["tau"] * vp_a)
-    const_g = (lin["bg"] - pg * lin_prev["bg"] + lin["kg"] @ iv["u_g"]
-               - pg * (lin_prev["kg"] @ ivp["u_g"]) + lin["tau"] * v_g
-               - pg * lin_prev["tau"] * vp_g)
-    return a_next, a_prev, a_c, np.concatenate([const_a, const_g])
-
-
-def gauss_markov_factor(k: int, lin_prev: dict, lin: dict, phi_a, phi_g, q_sigma,
-                        iv_prev: dict, iv: dict, d_prev, d):
-    """Gauss-Markov step from interval k-1 to k (see _drift_rows); d_prev/d: the drift
-    estimates (6,) [accel, gyro] removed from the two intervals' data; q_sigma (6,)."""
-    a_next, a_prev, a_c, const = _drift_rows(lin, lin_prev, phi_a, phi_g, iv, iv_prev)
-    const = const + np.concatenate([d[:3] - phi_a * d_prev[:3], d[3:] - phi_g * d_prev[3:]])
-    return linear((B(k), a_next), (B(k - 1), a_prev), (C_KEY, a_c), rhs=-const,
-                  sigmas=q_sigma)
-
-
-def drift_prior_factor(k: int, lin: dict, sigma, iv: dict, d):
-    """Stationary prior d(k) ~ N(0, sigma^2) on the first interval of a chain."""
-    a_next, _, a_c, const = _drift_rows(lin, lin, np.zeros(3), np.zeros(3), iv, None)
-    return linear((B(k), a_next), (C_KEY, a_c), rhs=-(const + d), sigmas=sigma)
+        a_c[:, i, SL_KA.start + 3 * i: SL_KA.start + 3 * i + 3] = \
+            -(iv["u_a"] - phi_a[:, i:i + 1] * up["u_a"])
+        a_c[:, 3 + i, SL_KG.start + 3 * i: SL_KG.start + 3 * i + 3] = \
+            -(iv["u_g"] - phi_g[:, i:i + 1] * up["u_g"])
+    v_a, vp_a = iv["du_a"] @ t_a.T, np.einsum("nij,nj->ni", tp_a, up["du_a"])
+    v_g, vp_g = iv["du_g"] @ t_g.T, np.einsum("nij,nj->ni", tp_g, up["du_g"])
+    a_c[:, :3, SL_TAU.start] = -(v_a - phi_a * vp_a)
+    a_c[:, 3:, SL_TAU.start] = -(v_g - phi_g * vp_g)
+    mv = np.einsum
+    const_a = (lin["ba"] - phi_a * prev["ba"] + iv["u_a"] @ lin["ka"].T
+               - phi_a * mv("nij,nj->ni", prev["ka"], up["u_a"]) + lin["tau"] * v_a
+               - phi_a * tau_prev[:, None] * vp_a + d[:, :3] - phi_a * d_prev[:, :3])
+    const_g = (lin["bg"] - phi_g * prev["bg"] + iv["u_g"] @ lin["kg"].T
+               - phi_g * mv("nij,nj->ni", prev["kg"], up["u_g"]) + lin["tau"] * v_g
+               - phi_g * tau_prev[:, None] * vp_g + d[:, 3:] - phi_g * d_prev[:, 3:])
+    rhs = -np.hstack([const_a, const_g])
+    out = []
+    for j in range(n):
+        k = k0 + j
+        if k == 0:
+            out.append(linear((B(k), a_next), (C_KEY, a_c[j]), rhs=rhs[j], sigmas=q_sigma[j]))
+        else:
+            out.append(linear((B(k), a_next), (B(k - 1), a_prev[j]), (C_KEY, a_c[j]),
+                              rhs=rhs[j], sigmas=q_sigma[j]))
+    return out
 
 
 def reference_imu_factor(k: int, omegas, accs, dts, gravity_e, gyro_noise: float,
@@ -259,65 +266,62 @@ def relative_pose_factor(k: int, rot_i, pos_i, rot_j, pos_j, att_cov_b, pos_cov_
 
 def velocity_change_factor(k: int, dvel_e, cov_e):
     """V(k+1) - V(k) = reference velocity change (ECEF, m/s), full covariance by whitening."""
-    w = np.linalg.inv(np.linalg.cholesky(cov_e))
+    w = whitening(cov_e)
     return linear((V(k), -w), (V(k + 1), w), rhs=w @ dvel_e, sigmas=np.ones(3))
 
 
-def _whitened(cov: np.ndarray) -> np.ndarray:
+def whitening(cov: np.ndarray) -> np.ndarray:
+    """W with W cov W^T = I (inverse Cholesky factor) of covariances (..., 3, 3)."""
     return np.linalg.inv(np.linalg.cholesky(cov))
 
 
 def reference_pose_gm_factor(k: int, xhat_i: gtsam.Pose3, xhat_j: gtsam.Pose3, rot_i, pos_i,
-                             rot_j, pos_j, phi_att: float, phi_pos: float, q_att_e, q_pos_e,
+                             rot_j, pos_j, phi_att: float, phi_pos: float, w_att_e, w_pos_e,
                              use_attitude: bool = True, use_position: bool = True,
                              k_next: int | None = None):
     """Reference attitude and position from keyframe k to k_next (default k+1; later across
     a reference outage) with first-order Gauss-Markov reference errors, decorrelated by
     differencing (Bryson and Henrikson 1968): with
     eps = Log(R_ref R^T) (ECEF rotation error) and rho = p_ref - p, the step
-    ``[eps_j - phi_att eps_i, rho_j - phi_pos rho_i]`` is white with covariance q (ECEF).
+    ``[eps_j - phi_att eps_i, rho_j - phi_pos rho_i]`` is white with covariance q (ECEF),
+    given by its whitening ``w_att_e``, ``w_pos_e`` (``whitening(q)``).
     Linearized at the current poses xhat (R = Rhat Exp(d_rot), p = that + Rhat d_t): exact
     to first order in the small reference error and rebuilt at every relinearization."""
-    a_i, a_j, b, covs = [], [], [], []
+    a_i, a_j, b = [], [], []
     r_i, r_j = xhat_i.rotation().matrix(), xhat_j.rotation().matrix()
     if use_attitude:
         e_i = gtsam.Rot3.Logmap(gtsam.Rot3(rot_i @ r_i.T))
         e_j = gtsam.Rot3.Logmap(gtsam.Rot3(rot_j @ r_j.T))
         blk_i, blk_j = np.zeros((3, 6)), np.zeros((3, 6))
-        blk_i[:, :3] = phi_att * r_i
-        blk_j[:, :3] = -r_j
+        blk_i[:, :3] = phi_att * w_att_e @ r_i
+        blk_j[:, :3] = -w_att_e @ r_j
         a_i.append(blk_i)
         a_j.append(blk_j)
-        b.append(-(e_j - phi_att * e_i))
-        covs.append(q_att_e)
+        b.append(-w_att_e @ (e_j - phi_att * e_i))
     if use_position:
         p_i, p_j = xhat_i.translation(), xhat_j.translation()
         blk_i, blk_j = np.zeros((3, 6)), np.zeros((3, 6))
-        blk_i[:, 3:] = phi_pos * r_i
-        blk_j[:, 3:] = -r_j
+        blk_i[:, 3:] = phi_pos * w_pos_e @ r_i
+        blk_j[:, 3:] = -w_pos_e @ r_j
         a_i.append(blk_i)
         a_j.append(blk_j)
-        b.append(-((pos_j - p_j) - phi_pos * (pos_i - p_i)))
-        covs.append(q_pos_e)
-    n = 3 * len(covs)
-    cov = np.zeros((n, n))
-    for i, c in enumerate(covs):
-        cov[3 * i:3 * i + 3, 3 * i:3 * i + 3] = c
-    w = _whitened(cov)
+        b.append(-w_pos_e @ ((pos_j - p_j) - phi_pos * (pos_i - p_i)))
+    n = 3 * len(b)
     kn = k + 1 if k_next is None else k_next
-    jf = gtsam.JacobianFactor(X(k), w @ np.vstack(a_i), X(kn), w @ np.vstack(a_j),
-                              w @ np.concatenate(b), gtsam.noiseModel.Unit.Create(n))
+    jf = gtsam.JacobianFactor(X(k), np.vstack(a_i), X(kn), np.vstack(a_j), np.concatenate(b),
+                              gtsam.noiseModel.Unit.Create(n))
     lin = gtsam.Values()
     lin.insert(X(k), xhat_i)
     lin.insert(X(kn), xhat_j)
     return gtsam.LinearContainerFactor(jf, lin)
 
 
-def reference_velocity_gm_factor(k: int, vel_i, vel_j, phi_vel: float, q_vel_e,
+def reference_velocity_gm_factor(k: int, vel_i, vel_j, phi_vel: float, w_vel_e,
                                  k_next: int | None = None):
     """Reference velocity with Gauss-Markov errors, differenced: with nu = v_ref - V,
-    ``nu_j - phi nu_i`` is white (ECEF); exactly linear in V(k), V(k_next) (default k+1)."""
-    w = _whitened(q_vel_e)
+    ``nu_j - phi nu_i`` is white (ECEF, whitening ``w_vel_e``); exactly linear in V(k),
+    V(k_next) (default k+1)."""
+    w = w_vel_e
     return linear((V(k), phi_vel * w), (V(k + 1 if k_next is None else k_next), -w),
                   rhs=-w @ (np.asarray(vel_j) - phi_vel * np.asarray(vel_i)),
                   sigmas=np.ones(3))

@@ -451,25 +451,28 @@ class Smoother:
         def rel(tau, dt):
             return 2.0 * dt / tau / max(1.0, tau / cfg.keyframe_dt_s)
 
-        for j in range(n_kf - 1):
+        n_int = n_kf - 1
+        ivs = {k: m[k] for k in ("u_a", "u_g", "du_a", "du_g")}
+        # the step from interval k-1 to k spans the mean of their lengths
+        dtm = 0.5 * (m["dt"] + np.concatenate([m["dt"][:1], m["dt"][:-1]]))
+        phi_a = np.exp(-pr.gm_a_accel[None, :] * dtm[:, None])
+        phi_g = np.exp(-pr.gm_a_gyro[None, :] * dtm[:, None])
+        q = pr.gm_sigma[None, :] * np.sqrt(1.0 - np.hstack([phi_a, phi_g]) ** 2)
+        ks = lo + np.arange(n_int)
+        first = ks == 0                    # the chain's start: the stationary prior
+        phi_a[first], phi_g[first] = 0.0, 0.0
+        q[first] = pr.gm_sigma
+        d_prev = np.vstack([d_all[lo - 1:lo] if lo > 0 else np.zeros((1, 6)),
+                            d_all[lo:lo + n_int - 1]])
+        for f in fx.drift_factors(lo, ld, ld_prev, phi_a, phi_g, np.maximum(q, 1e-15), ivs,
+                                  u_prev, d_all[lo:lo + n_int], d_prev):
+            add(f, "drift")
+        for j in range(n_int):
             k = lo + j
             if init is None:
                 values.insert(fx.B(k), gtsam.imuBias.ConstantBias())
             else:
                 values.update(fx.B(k), gtsam.imuBias.ConstantBias())
-            u = _interval(m, j)
-            if k == 0:
-                add(fx.drift_prior_factor(k, ld, pr.gm_sigma, u, d_all[k]), "drift")
-            else:
-                up = u_prev if j == 0 else _interval(m, j - 1)
-                dtm = 0.5 * (m["dt"][j] + (m["dt"][j - 1] if j > 0 else m["dt"][j]))
-                phi_a = np.exp(-pr.gm_a_accel * dtm)
-                phi_g = np.exp(-pr.gm_a_gyro * dtm)
-                q = pr.gm_sigma * np.sqrt(1.0 - np.concatenate([phi_a, phi_g]) ** 2)
-                add(fx.gauss_markov_factor(k, ld_prev if j == 0 else ld, ld, phi_a, phi_g,
-                                           np.maximum(q, 1e-15), up, u, d_all[k - 1],
-                                           d_all[k]), "drift")
-            u_prev = u
             dt = m["dt"][j]
             if m["mems_ok"][j]:
                 add(fx.imu_factor(k, m["w_sub"][j], m["a_sub"][j], m["dt_sub"][j],
@@ -503,7 +506,7 @@ class Smoother:
                                                                       dt)
                                               + np.eye(3) * 1e-10),
                     "increments")
-        return graph, values, kinds, u_prev
+        return graph, values, kinds, _interval(m, n_int - 1)
 
     def _gauss_markov_reference(self) -> bool:
         """Differenced Gauss-Markov reference factors; without the increment information
@@ -524,39 +527,46 @@ class Smoother:
         if first:
             self._prev_ref = None
         prev = self._prev_ref
-        for j in range(start, n_kf):
-            if not m["on_ref"][j]:
-                continue
-            k = lo + j
-            here = {"k": k, "t": float(m["times"][j]), "rot": refk.rot_eb[j],
-                    "pos": refk.pos_e[j], "vel": refk.vel_e[j]}
-            if gm_ref and prev is not None:
-                dt = here["t"] - prev["t"]
-                pa, pp, pv = (np.exp(-dt / cfg.reference_att_tau_s),
-                              np.exp(-dt / cfg.reference_pos_tau_s),
-                              np.exp(-dt / cfg.reference_vel_tau_s))
-                # plus the white floors of the differenced (two-sample) observation
-                fa, fp, fv = (2.0 * cfg.reference_att_floor_rad**2,
-                              2.0 * cfg.reference_pos_floor_m**2,
-                              2.0 * cfg.reference_vel_floor_m_s**2)
+        js = [j for j in range(start, n_kf) if m["on_ref"][j]]
+        heres = [{"k": lo + j, "t": float(m["times"][j]), "rot": refk.rot_eb[j],
+                  "pos": refk.pos_e[j], "vel": refk.vel_e[j]} for j in js]
+        prevs = [prev, *heres[:-1]]
+        steps = [i for i, p in enumerate(prevs[:len(heres)]) if gm_ref and p is not None]
+        step_of = {i: n for n, i in enumerate(steps)}
+        if steps:
+            # the differenced steps' covariances, whitened all at once
+            jj = np.array([js[i] for i in steps])
+            dt = np.array([heres[i]["t"] - prevs[i]["t"] for i in steps])
+            pa = np.exp(-dt / cfg.reference_att_tau_s)
+            pp = np.exp(-dt / cfg.reference_pos_tau_s)
+            pv = np.exp(-dt / cfg.reference_vel_tau_s)
+            # plus the white floors of the differenced (two-sample) observation
+            eye = np.eye(3)[None]
+            w_att = fx.whitening((1.0 - pa**2)[:, None, None] * refk.att_cov_e[jj]
+                                 + eye * 2.0 * cfg.reference_att_floor_rad**2)
+            w_pos = fx.whitening((1.0 - pp**2)[:, None, None] * refk.pos_cov_e[jj]
+                                 + eye * 2.0 * cfg.reference_pos_floor_m**2)
+            w_vel = fx.whitening((1.0 - pv**2)[:, None, None] * refk.vel_cov_e[jj]
+                                 + eye * 2.0 * cfg.reference_vel_floor_m_s**2)
 
-                def xhat(d):
-                    key = fx.X(d["k"])
-                    if init is not None and init.exists(key):
-                        return init.atPose3(key)
-                    return gtsam.Pose3(gtsam.Rot3(d["rot"]), d["pos"])
+        def xhat(d):
+            key = fx.X(d["k"])
+            if init is not None and init.exists(key):
+                return init.atPose3(key)
+            return gtsam.Pose3(gtsam.Rot3(d["rot"]), d["pos"])
 
+        for i, (j, here) in enumerate(zip(js, heres, strict=True)):
+            k, prev = here["k"], prevs[i]
+            if i in step_of:
+                n = step_of[i]
                 if use_att or cfg.use_position:
                     add(fx.reference_pose_gm_factor(
                         prev["k"], xhat(prev), xhat(here), prev["rot"], prev["pos"],
-                        here["rot"], here["pos"], pa, pp,
-                        (1.0 - pa**2) * refk.att_cov_e[j] + np.eye(3) * fa,
-                        (1.0 - pp**2) * refk.pos_cov_e[j] + np.eye(3) * fp,
+                        here["rot"], here["pos"], pa[n], pp[n], w_att[n], w_pos[n],
                         use_att, cfg.use_position, k_next=k), "reference_pose")
                 if cfg.use_velocity:
-                    add(fx.reference_velocity_gm_factor(
-                        prev["k"], prev["vel"], here["vel"], pv,
-                        (1.0 - pv**2) * refk.vel_cov_e[j] + np.eye(3) * fv, k_next=k),
+                    add(fx.reference_velocity_gm_factor(prev["k"], prev["vel"], here["vel"],
+                                                        pv[n], w_vel[n], k_next=k),
                         "reference_velocity")
             else:
                 # stationary prior of the first keyframe, or (inflated model) every keyframe
@@ -571,7 +581,7 @@ class Smoother:
                 if cfg.use_velocity:
                     add(fx.velocity_prior(k, refk.vel_e[j], refk.vel_cov_e[j] * f_vel),
                         "reference_velocity")
-            prev = here
+        prev = heres[-1] if heres else prev
         self._prev_ref = prev
 
     def _standstill(self, lo: int, start: int, n_kf: int, m: dict, values: gtsam.Values,
