@@ -70,10 +70,13 @@ def _chi2_999(dim: int) -> float:
 
 
 def assess(families: dict[str, dict], gating: dict[str, dict] | None = None,
-           notes: list[str] | None = None) -> dict:
+           notes: list[str] | None = None, causes: list[tuple[str, str]] | None = None
+           ) -> dict:
     """The quality block. families: {name: {"chi2": float, "dim": int}}; gating (filter):
-    {name: {"accepted": n, "rejected": n}}; notes: warnings found elsewhere (outages,
-    clock), each making the verdict at least ``warn``."""
+    {name: {"accepted": n, "rejected": n}}; notes: warnings found elsewhere (clock), each
+    making the verdict at least ``warn``; causes: (level "fail" | "warn" | "info", text)
+    found by memscal.diagnose, listed first among the reasons ("info" leaves the verdict
+    as it is)."""
     reasons: list[str] = []
     level = 0
     per_dim = {}
@@ -105,7 +108,12 @@ def assess(families: dict[str, dict], gating: dict[str, dict] | None = None,
     for note in notes or []:
         level = max(level, 1)
         reasons.append(note)
-    return {"verdict": ("pass", "warn", "fail")[level], "reasons": reasons,
+    found = []
+    for lvl, text in causes or []:
+        level = max(level, {"fail": 2, "warn": 1}.get(lvl, 0))
+        found.append(text)
+    return {"verdict": ("pass", "warn", "fail")[level], "reasons": found + reasons,
+            "likely_causes": found,
             "chi2_per_dim": per_dim,
             "thresholds": {"fail_chi2_per_dim": FAIL_CHI2_PER_DIM,
                            "warn_chi2_per_dim": WARN_CHI2_PER_DIM,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 import time
 
 import numpy as np
@@ -64,6 +65,9 @@ def register(sub) -> None:
                    help="known true coefficients (simulation): report the errors in sigmas")
     p.add_argument("--report", metavar="OUT.png",
                    help="plot: estimates with 3-sigma while streaming, drift series, dS")
+    p.add_argument("--strict", action="store_true",
+                   help="exit with status 3 unless the fit's verdict (report.quality, "
+                        "docs/smoother.md) is pass; the coefficients file is written anyway")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=run)
 
@@ -107,6 +111,11 @@ def run(args) -> int:
         plot_calibration(result, read_log(args.log), args.report, truth=truth,
                          factory=factory)
     _print_summary(result, truth, elapsed, args)
+    verdict = result.report["quality"]["verdict"]
+    if args.strict and verdict != "pass":
+        print(f"memscal calibrate: --strict: the fit's verdict is {verdict}, not pass",
+              file=sys.stderr)
+        return 3
     return 0
 
 

@@ -10,6 +10,7 @@ import time
 from memscal.errors import MemscalError
 from memscal.jsonfile import write_text_atomic
 from memscal.progress import Progress
+from memscal.quality import summary_lines
 from memscal.service.config import DEFAULT_ENDPOINT
 
 
@@ -152,6 +153,10 @@ def print_coefficients(doc: dict) -> None:
                                             for b, s in zip(g["bias"], gs, strict=True)))
     print("accel bias, mg:    " + "  ".join(f"{b / 9.80665e-3:+.4f}±{s / 9.80665e-3:.4f}"
                                             for b, s in zip(a["bias"], as_, strict=True)))
+    quality = (doc.get("report") or {}).get("quality")
+    if quality:
+        for line in summary_lines(quality):
+            print(line)
 
 
 def _write_json(path: str, doc) -> None:

@@ -21,7 +21,8 @@ def register(sub) -> None:
             "gyro and accelerometer axis with 1-sigma confidence intervals, a fit of white "
             "noise (angle/velocity random walk), a first-order Gauss-Markov drift and rate "
             "random walk, and the bias-instability read-off (minimum / 0.664). LOG is a "
-            "drive log (its MEMS channel; default span: before the reference starts moving) "
+            "drive log (its MEMS channel; default span: the longest static span found in the "
+            "MEMS data, with the reference's speed, minus a second at each end) "
             "or a bench log (default: its longest static segment). NOISE.json is SI; its "
             "noise_density and gauss_markov fields feed `memscal calibrate --noise` and "
             "`memscal ekf --noise` (docs/noise.md)."))
@@ -29,9 +30,11 @@ def register(sub) -> None:
     p.add_argument("--out", required=True, metavar="NOISE.json", help="noise file to write")
     p.add_argument("--plot", metavar="OUT.png", help="log-log Allan deviation plot")
     p.add_argument("--start", type=float, metavar="S", help="drive log: start of the static "
-                   "span, s (default: first MEMS sample)")
+                   "span, s (default: that of the static span found, the longest or the one "
+                   "holding --end)")
     p.add_argument("--end", type=float, metavar="S", help="drive log: end of the static span, "
-                   "s (default: end of the stationary part)")
+                   "s (default: that of the static span found, the longest or the one "
+                   "holding --start)")
     p.add_argument("--segment", metavar="NAME", help="bench log: static segment to analyse "
                    "(default: the longest)")
     p.add_argument("--coefficients-out", metavar="C.json",

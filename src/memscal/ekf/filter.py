@@ -48,6 +48,7 @@ from memscal.io.records import CalibrationLog, ImuSamples
 from memscal.nav import earth, increments, strapdown, transform
 from memscal.nav.epochs import outages, select_epochs
 from memscal.nav.interpolate import interpolate_reference
+from memscal.noise.auto import fill_missing_noise, identify_noise, needs_noise
 from memscal.quality import assess, clock_warnings
 
 from . import model as M
@@ -116,6 +117,9 @@ class EkfConfig:
     default_accel_vrw: float = 0.05 * _M_S_SQRT_H
     # IMU stamps regularized against the sample counter (memscal.io.timing)
     regularize_stamps: bool = True
+    # white-noise densities the prior lacks identified from a static span of the log
+    # (memscal.noise.auto)
+    identify_noise: bool = True
     # the MEMS-to-reference time offset (on top of the declared one) is a state with this
     # prior sigma (s); a pass that finds it significant is repeated with it applied
     estimate_time_offset: bool = True
@@ -511,6 +515,11 @@ def run_ekf(log: CalibrationLog, config: EkfConfig | None = None,
     t_wall = _time.perf_counter()
     report_progress = progress or (lambda phase, frac: None)
     log = log.on_reference_clock(cfg.regularize_stamps)
+    noise_report = {"source": "the prior", "identified": None}
+    if cfg.identify_noise and needs_noise(factory, log.metadata):
+        noise = identify_noise(log.mems, log.reference, log.metadata.mems_rate_hz)
+        factory, meta, noise_report = fill_missing_noise(factory, log.metadata, noise)
+        log = replace(log, metadata=meta)
     applied = 0.0
     for attempt in range(3):
         res = _filter_pass(log, cfg, factory, report_progress, applied)
@@ -525,6 +534,7 @@ def run_ekf(log: CalibrationLog, config: EkfConfig | None = None,
         log = replace(log, mems=ImuSamples(m.time_s + residual, m.dtheta_rad, m.dvel_m_s,
                                            m.temperature_c, m.counter))
     res.report["time_offset"]["passes"] = attempt + 1
+    res.report["noise_model"] = noise_report
     res.report["ekf"]["run_time_s"] = _time.perf_counter() - t_wall
     return res
 

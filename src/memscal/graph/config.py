@@ -74,6 +74,9 @@ class SmootherConfig:
     use_standstill: bool = False
     # IMU stamps regularized against the sample counter (memscal.io.timing)
     regularize_stamps: bool = True
+    # white-noise densities the prior lacks identified from a static span of the log
+    # (memscal.noise.auto)
+    identify_noise: bool = True
     # the MEMS-to-reference time offset (on top of the log's declared one) is estimated,
     # with this prior sigma (s): 10 ms covers host-stamped logs
     estimate_time_offset: bool = True

@@ -9,11 +9,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import gtsam
 import numpy as np
 
+from memscal import diagnose
 from memscal.coefficients import CoefficientSet, GaussMarkov, SensorCoefficients
 from memscal.graph import factors as fx
 from memscal.identification import identify_gauss_markov
+from memscal.nav import transform
 from memscal.quality import assess, clock_warnings
 
 
@@ -66,6 +69,10 @@ class CalibrationResult:
         report = {
             "model_note": "coefficients describe the errors remaining in the logged MEMS data",
             "prior_source": prior.source,
+            "noise_model": {**(getattr(smoother, "noise_report", None) or
+                               {"source": "the prior", "identified": None}),
+                            "gyro_noise_density_rad_sqrt_s": prior.gyro_noise,
+                            "accel_noise_density_m_s_sqrt_s": prior.accel_noise},
             "observability": {
                 "posterior_over_prior_sigma": dict(zip(fx.CAL_NAMES, ratio.tolist(),
                                                        strict=True)),
@@ -105,7 +112,9 @@ class CalibrationResult:
             "covariance": cov[:fx.CAL_DIM, :fx.CAL_DIM].tolist(),
             "covariance_order": list(fx.CAL_NAMES),
         }
-        report["quality"] = assess(residuals, notes=report["timing"]["warnings"])
+        report["diagnostics"] = _diagnostics(smoother, m, c, prior)
+        report["quality"] = assess(residuals, notes=report["timing"]["warnings"],
+                                   causes=_causes(report))
         return cls(coeffs, c[:fx.CAL_DIM], cov[:fx.CAL_DIM, :fx.CAL_DIM],
                    prior.sigma[:fx.CAL_DIM], smoother.kf.time_s,
                    drift, smoother.partials, report)
@@ -142,6 +151,83 @@ def _standstill_report(smoother, graph, est) -> dict:
             "note": "keyframes at rest share one pose up to a white jitter and have zero "
                     "velocity (SmootherConfig.standstill_*); an inconsistent stretch moved "
                     "more than that: calibrate again without --standstill"}
+
+
+def _diagnostics(smoother, m: dict, c: np.ndarray, prior) -> dict:
+    """memscal.diagnose on the final solution: the axis map of the MEMS against the
+    reference's rotations, the lever-arm pattern in the velocity residuals, coefficients far
+    from their prior."""
+    refk, on_ref = m["ref"], np.asarray(m["on_ref"], bool)
+    n = refk.rot_eb.shape[0]
+    both = on_ref[:-1] & on_ref[1:]
+    theta_ref = np.array([gtsam.Rot3.Logmap(gtsam.Rot3(refk.rot_eb[k].T @ refk.rot_eb[k + 1]))
+                          for k in range(n - 1)])
+    # the raw MEMS rotations (the estimate may have absorbed part of a wrong mapping)
+    cs = np.cumsum(m["split"].dtheta_rad, axis=0)
+    rel = m["split"].index
+    axes = diagnose.axis_mapping((cs[rel[1:]] - cs[rel[:-1]])[both], theta_ref[both])
+    lever = diagnose.lever_arm_error(refk.rot_eb, m["dvel"], refk.gravity_e[:-1], m["dt"],
+                                     refk.vel_e, m["rate_b"], both)
+    if lever is not None:
+        c_mount = transform.euler_to_dcm(*smoother.meta.mounting_rpy_rad)
+        lever["error_reference_axes_m"] = (c_mount @ np.asarray(
+            lever["error_mems_axes_m"])).tolist()
+    xc = None
+    rimu = smoother._rimu.get()
+    if not smoother.cfg.estimate_time_offset and rimu is not None:
+        from memscal.capture.alignment import estimate_log_offset
+        from memscal.errors import MemscalError
+
+        meta = smoother.meta
+        try:
+            xc = estimate_log_offset(smoother._mems.get(), meta.mems_rate_hz, rimu,
+                                     meta.reference_imu_rate_hz or meta.mems_rate_hz
+                                     ).to_dict()
+        except MemscalError:
+            xc = None
+    return {"axis_mapping": axes, "lever_arm": lever, "time_offset_by_correlation": xc,
+            "prior_conflicts": diagnose.prior_conflicts(
+                c[:fx.CAL_DIM], prior.mean[:fx.CAL_DIM], prior.sigma[:fx.CAL_DIM],
+                list(fx.CAL_NAMES))}
+
+
+def _causes(report: dict) -> list[tuple[str, str]]:
+    """The likely causes the diagnostics point to, most specific first: a time offset held
+    at a wrong value (found by correlating rate magnitudes, which no mounting changes; a lag
+    distorts the axis map and mimics a lever arm), the axis mapping, the lever arm, then a
+    prior conflict where nothing structural was found."""
+    d, out = report["diagnostics"], []
+    xc = d.get("time_offset_by_correlation")
+    offset_wrong = xc is not None and abs(xc["offset_s"]) > 1e-3
+    if offset_wrong:
+        out.append(("fail" if abs(xc["offset_s"]) > 5e-3 else "warn",
+                    f"time offset: the MEMS and reference IMU rates line up "
+                    f"{xc['offset_s'] * 1e3:+.1f} ms apart beyond the declared offset "
+                    "(cross-correlation), and the offset is held: declare it in the log or "
+                    "let it be estimated"))
+    ax = d["axis_mapping"]
+    if ax is not None and not ax["consistent"] and not offset_wrong:
+        out.append(("fail", f"axis mapping or mounting: {diagnose.describe_map(ax['matrix'])}"
+                    " (the MEMS rotations against the reference's, declared mounting "
+                    "applied); fix the axis mapping or the mounting in the log"))
+    la = d["lever_arm"]
+    if la is not None and la["significant"] and not offset_wrong and not out:
+        e = np.asarray(la["error_reference_axes_m"])
+        out.append(("fail", "lever arm: the MEMS and reference velocity changes differ by "
+                    f"Delta[R (omega x dl)]: the true lever arm looks {np.round(e, 3).tolist()} "
+                    f"m (reference body axes, |dl| = {la['norm_m']:.2f} m) from the declared "
+                    "one"))
+    pc = d["prior_conflicts"]
+    if pc and not out:
+        names = ", ".join(f"{p['name']} ({p['prior_sigmas']:+.0f} sigma)" for p in pc[:4])
+        out.append(("warn", f"prior conflict: {names} far outside the prior (a wrong "
+                    "factory file, or a unit worse than its data sheet)"))
+    to = report["time_offset"]
+    if to["estimated"] and abs(to["estimated_s"]) > max(1e-3, 5 * to["sigma_s"]):
+        out.append(("info", f"time offset: the MEMS stamps are {to['estimated_s'] * 1e3:+.2f} "
+                    "ms off the reference beyond the declared offset (estimated and applied; "
+                    "declare it in the log)"))
+    return out
 
 
 def _time_offset_report(smoother, c: np.ndarray, sig: np.ndarray) -> dict:

@@ -278,6 +278,7 @@ class Smoother:
                                             cfg.standstill_max_turn_rad, turned,
                                             cfg.standstill_max_rotation_rad)
         out = {"times": times, "rest": rest, "on_ref": on_ref, "ref_w": ref_w,
+               "rate_b": rate_b,
                "ref": problem.reference_at_keyframes(ref_w, meta, times, cfg, rate_b)}
         self._static_cache[key] = out
         return out

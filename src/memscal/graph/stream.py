@@ -18,6 +18,7 @@ from memscal.coefficients import CoefficientSet
 from memscal.graph.config import SmootherConfig
 from memscal.graph.smoother import Smoother
 from memscal.io.records import CalibrationLog, LogMetadata
+from memscal.noise.auto import MAX_SCAN_S, fill_missing_noise, identify_noise, needs_noise
 
 #: MEMS batches between two iSAM2 steps (a batch of the log writer is ~5 s at 200 Hz).
 STEP_EVERY_BATCHES = 20
@@ -25,10 +26,13 @@ STEP_EVERY_BATCHES = 20
 
 def _run(meta: LogMetadata, batches: Iterable[tuple[str, object]], cfg: SmootherConfig,
          factory: CoefficientSet | None, progress, expected_end_s: float | None,
-         counts: dict[str, int] | None = None):
+         counts: dict[str, int] | None = None, noise: dict | None = None):
     """Feed ("mems" | "reference" | "reference_imu", record) batches to a Smoother;
-    ("step", None) adds the complete chunks to iSAM2."""
+    ("step", None) adds the complete chunks to iSAM2. ``noise``: identified from the log
+    (memscal.noise.auto), filling what the prior lacks."""
+    factory, meta, noise_report = fill_missing_noise(factory, meta, noise)
     cal = Smoother(meta, cfg, factory, progress, expected_end_s=expected_end_s)
+    cal.noise_report = noise_report
     if counts:
         cal.reserve(counts.get("mems", 0), counts.get("reference", 0),
                     counts.get("reference_imu", 0))
@@ -68,7 +72,10 @@ def calibrate(log: CalibrationLog, config: SmootherConfig | None = None,
             yield "step", None
 
     end = float(min(log.mems.time_s[-1], log.reference.time_s[-1]))
-    return _run(log.metadata, batches(), cfg, factory, progress, end)
+    noise = None
+    if cfg.identify_noise and needs_noise(factory, log.metadata):
+        noise = identify_noise(log.mems, log.reference, log.metadata.mems_rate_hz)
+    return _run(log.metadata, batches(), cfg, factory, progress, end, noise=noise)
 
 
 def calibrate_file(path: str | os.PathLike, config: SmootherConfig | None = None,
@@ -94,6 +101,10 @@ def calibrate_file(path: str | os.PathLike, config: SmootherConfig | None = None
     counts = {kinds[t]: (chans[t].samples or 0) for t in topics}
     mems_ch = chans.get(S.TOPIC_MEMS)
     end = mems_ch.last_time_s if mems_ch is not None else None
+    identified = None
+    if cfg.identify_noise and needs_noise(factory, meta) and mems_ch is not None:
+        identified = identify_noise(*_head(reader, mems_ch.first_time_s + MAX_SCAN_S),
+                                    meta.mems_rate_hz, str(path))
 
     def batches():
         n = 0
@@ -103,7 +114,19 @@ def calibrate_file(path: str | os.PathLike, config: SmootherConfig | None = None
             if n % STEP_EVERY_BATCHES == 0 and topic == S.TOPIC_MEMS:
                 yield "step", None
 
-    return _run(meta, batches(), cfg, factory, progress, end, counts)
+    return _run(meta, batches(), cfg, factory, progress, end, counts, identified)
+
+
+def _head(reader, end_s: float):
+    """The MEMS samples and reference solution of a file up to end_s (the static search)."""
+    from memscal.io import schemas as S
+    from memscal.io.records import ImuSamples, ReferenceNav
+
+    mems, ref = [], []
+    for topic, rec in reader.iter_batches([S.TOPIC_MEMS, S.TOPIC_REFERENCE], end_s=end_s):
+        (mems if topic == S.TOPIC_MEMS else ref).append(rec)
+    empty = ImuSamples(np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)))
+    return ImuSamples.concat(mems) or empty, ReferenceNav.concat(ref)
 
 
 def _slice(rec, a: int, b: int):

@@ -73,6 +73,12 @@ class ImuSamples:
     def __len__(self) -> int:
         return self.time_s.size
 
+    @classmethod
+    def concat(cls, parts: list[ImuSamples | None]) -> ImuSamples | None:
+        """Consecutive pieces joined (None for no samples; an optional field is kept only
+        where every piece has it)."""
+        return _concat(cls, parts)
+
     def slice(self, start: int, stop: int) -> ImuSamples:
         """Samples ``start:stop`` (views, not copies)."""
         return ImuSamples(
@@ -120,6 +126,25 @@ class ReferenceNav:
 
     def __len__(self) -> int:
         return self.time_s.size
+
+    @classmethod
+    def concat(cls, parts: list[ReferenceNav | None]) -> ReferenceNav | None:
+        """Consecutive pieces joined (None for no samples)."""
+        return _concat(cls, parts)
+
+
+def _concat(cls, parts):
+    parts = [p for p in parts if p is not None and len(p)]
+    if not parts:
+        return None
+    if len(parts) == 1:
+        return parts[0]
+
+    def cat(name):
+        vals = [getattr(p, name) for p in parts]
+        return None if any(v is None for v in vals) else np.concatenate(vals)
+
+    return cls(**{name: cat(name) for name in parts[0].__dict__})
 
 
 @dataclass

@@ -150,7 +150,7 @@ class SampleClock:
                 continue
             self._pending.append(part)
             out.append(self._drain(final=False))
-        return _concat([o for o in out if o is not None])
+        return ImuSamples.concat([o for o in out if o is not None])
 
     def flush(self) -> ImuSamples | None:
         out = self._drain(final=True)
@@ -244,8 +244,8 @@ class SampleClock:
             return True
         self._period = a.period_s
         if r.numbered_by == "stamps":
-            self._numbers = [number_by_stamps(_concat(self._pending).time_s, a.period_s,
-                                              int(n[0]))]
+            pending = ImuSamples.concat(self._pending)
+            self._numbers = [number_by_stamps(pending.time_s, a.period_s, int(n[0]))]
             self._n_last = int(self._numbers[0][-1])
         self._n0 = int(n[0])
         r.regularized = True
@@ -254,7 +254,7 @@ class SampleClock:
     def _drain(self, final: bool) -> ImuSamples | None:
         if not self._pending:
             return None
-        rec = _concat(self._pending)
+        rec = ImuSamples.concat(self._pending)
         n = np.concatenate(self._numbers)
         if self._mode is None:
             if not self._decide(rec.time_s, n, final):
@@ -331,25 +331,10 @@ class SampleClock:
                       f"{r.jitter_rms_s * 1e3:.3f} ms RMS scatter removed")
 
 
-def _concat(recs: list[ImuSamples]) -> ImuSamples | None:
-    recs = [r for r in recs if r is not None and len(r)]
-    if not recs:
-        return None
-    if len(recs) == 1:
-        return recs[0]
-
-    def cat(name):
-        vals = [getattr(r, name) for r in recs]
-        return None if any(v is None for v in vals) else np.concatenate(vals)
-
-    return ImuSamples(cat("time_s"), cat("dtheta_rad"), cat("dvel_m_s"), cat("temperature_c"),
-                      cat("counter"))
-
-
 def on_clock(rec: ImuSamples, nominal_rate_hz: float, offset_s: float | None = 0.0,
              regularize: bool = True, stream: str = "MEMS") -> tuple[ImuSamples, ClockReport]:
     """A whole record on the reference clock (SampleClock over it at once)."""
     clock = SampleClock(nominal_rate_hz, offset_s, regularize, stream)
     head = clock.push(rec)
     tail = clock.flush()
-    return _concat([head, tail]), clock.report
+    return ImuSamples.concat([head, tail]), clock.report

@@ -6,7 +6,15 @@ checked: no gaps (a step longer than 1.5 nominal periods), and no motion (1-s me
 angular rate off their median by more than ``MOTION_RATE_RAD_S``, or of the specific force by
 more than ``MOTION_ACCEL_M_S2``); both are errors that name the file, channel and time.
 
-Public names: StaticRecord, load_static_record, MOTION_RATE_RAD_S, MOTION_ACCEL_M_S2.
+Static spans of a drive log are found from the MEMS data itself (``static_spans``): runs of
+1-s blocks whose mean rate and specific force stay within those limits of the run's mean and
+whose scatter stays below VIBRATION_FACTOR times the quietest blocks' (a rolling car
+vibrates), and, where the log has a reference, below REST_SPEED_M_S; a guard block is left
+off each end. The reference alone (its speed) reacts late: a car accelerating at 1 m/s^2
+reaches 0.3 m/s after 0.3 s, and its pitch changes before that.
+
+Public names: StaticRecord, load_static_record, static_spans, MOTION_RATE_RAD_S,
+MOTION_ACCEL_M_S2, VIBRATION_FACTOR, REST_SPEED_M_S, MIN_STATIC_S.
 """
 
 from __future__ import annotations
@@ -23,6 +31,63 @@ from memscal.errors import LogFormatError, MemscalError
 MOTION_RATE_RAD_S = 5e-3
 #: 1-s mean specific force off the record's median by more than this is motion, m/s^2.
 MOTION_ACCEL_M_S2 = 0.05
+
+
+#: A 1-s block whose scatter exceeds this many times the quietest blocks' is vibrating.
+VIBRATION_FACTOR = 3.0
+#: Horizontal reference speed below which the car can be at rest, m/s.
+REST_SPEED_M_S = 0.05
+#: Shortest static span ``static_spans`` reports, s.
+MIN_STATIC_S = 30.0
+
+
+def static_spans(time_s: np.ndarray, dtheta: np.ndarray, dvel: np.ndarray, dt_s: float,
+                 ref_time_s: np.ndarray | None = None, ref_speed_m_s: np.ndarray | None = None,
+                 min_length_s: float = MIN_STATIC_S) -> list[tuple[float, float]]:
+    """(start_s, end_s) of the spans where the unit is at rest by its own increments (and
+    the reference's speed, where given), longest first."""
+    w = max(round(1.0 / dt_s), 1)
+    nb = time_s.size // w
+    if nb < 3:
+        return []
+    sl = slice(0, nb * w)
+    dur = w * dt_s
+    rate = dtheta[sl].reshape(nb, w, 3)
+    force = dvel[sl].reshape(nb, w, 3)
+    r_mean, f_mean = rate.sum(axis=1) / dur, force.sum(axis=1) / dur
+    # scatter of the samples within each block (white noise, vibration)
+    scatter = np.linalg.norm(rate.std(axis=1), axis=1) / np.sqrt(dt_s)
+    quiet = np.percentile(scatter, 10.0)
+    calm = scatter <= VIBRATION_FACTOR * max(quiet, 1e-12)
+    t_end = time_s[w - 1::w][:nb]
+    if ref_time_s is not None and ref_speed_m_s is not None and ref_time_s.size > 1:
+        fast = ref_speed_m_s >= REST_SPEED_M_S
+        # a block is moving by the reference if any of its reference samples is fast
+        cum = np.concatenate([[0], np.cumsum(fast)])
+        a = np.searchsorted(ref_time_s, t_end - dur, side="left")
+        b = np.searchsorted(ref_time_s, t_end, side="right")
+        calm &= cum[b] - cum[a] == 0
+    spans, start = [], None
+    acc_r = acc_f = None
+    n = 0
+    for k in range(nb + 1):
+        ok = k < nb and calm[k]
+        if ok and start is not None:
+            mr, mf = acc_r / n, acc_f / n
+            ok = (np.linalg.norm(r_mean[k] - mr) <= MOTION_RATE_RAD_S
+                  and np.linalg.norm(f_mean[k] - mf) <= MOTION_ACCEL_M_S2)
+        if ok and start is not None:
+            acc_r, acc_f, n = acc_r + r_mean[k], acc_f + f_mean[k], n + 1
+            continue
+        if start is not None and n >= 3:
+            # leave a guard block off each end (motion starts within a block)
+            a, b = start + 1, start + n - 2
+            if (b - a + 1) * dur >= min_length_s:
+                spans.append((float(t_end[a] - dur), float(t_end[b])))
+        start = None
+        if k < nb and calm[k]:
+            start, acc_r, acc_f, n = k, r_mean[k].copy(), f_mean[k].copy(), 1
+    return sorted(spans, key=lambda s: s[0] - s[1])
 
 
 @dataclass
@@ -78,24 +143,38 @@ def _check(time_s: np.ndarray, dtheta: np.ndarray, dvel: np.ndarray, dt_s: float
 def _from_drive_log(path: Path, start_s: float | None, end_s: float | None) -> StaticRecord:
     from memscal.io import schemas as S
     from memscal.io.reader import read_log
-    from memscal.nav.free_inertial import default_start_s
 
     log = read_log(path)
     mems, meta = log.mems, log.metadata
-    lo = float(mems.time_s[0]) if start_s is None else float(start_s)
-    if end_s is not None:
-        hi = float(end_s)
-    else:                                  # the stationary part before the drive
-        hi = default_start_s(log) if len(log.reference) else float(mems.time_s[-1])
-        if hi <= lo + 1.0:                 # never stationary by the reference: all of it
-            hi = float(mems.time_s[-1])
+    dt = 1.0 / meta.mems_rate_hz
+    if start_s is None or end_s is None:
+        # the static span by the data themselves (and the reference's speed)
+        ref = log.reference
+        speed = np.hypot(ref.vel_ned_m_s[:, 0], ref.vel_ned_m_s[:, 1]) if len(ref) else None
+        spans = static_spans(mems.time_s, mems.dtheta_rad, mems.dvel_m_s, dt,
+                             ref.time_s if len(ref) else None, speed)
+        if start_s is not None or end_s is not None:
+            at = float(start_s if start_s is not None else end_s)
+            spans = [s for s in spans if s[0] <= at <= s[1]]
+        if not spans:
+            where = ("" if start_s is None and end_s is None
+                     else f" containing t = {at:.1f} s")
+            raise MemscalError(f"{path}: channel {S.TOPIC_MEMS}: no static span of at least "
+                               f"{MIN_STATIC_S:g} s{where} (rate within "
+                               f"{MOTION_RATE_RAD_S:g} rad/s, specific force within "
+                               f"{MOTION_ACCEL_M_S2:g} m/s^2, no vibration); give "
+                               "--start/--end")
+        span = spans[0]
+        lo = span[0] if start_s is None else max(float(start_s), span[0])
+        hi = span[1] if end_s is None else min(float(end_s), span[1])
+    else:
+        lo, hi = float(start_s), float(end_s)
     k0, k1 = np.searchsorted(mems.time_s, [lo, hi], side="left")
     where = f"{path}: channel {S.TOPIC_MEMS} ({lo:.1f} .. {hi:.1f} s)"
     if k1 - k0 < 20:
         raise MemscalError(f"{where}: {k1 - k0} samples; the noise analysis needs a static "
                            "record of many samples")
     sel = mems.slice(int(k0), int(k1))
-    dt = 1.0 / meta.mems_rate_hz
     _check(sel.time_s, sel.dtheta_rad, sel.dvel_m_s, dt, where)
     return StaticRecord(sel.dtheta_rad, sel.dvel_m_s, dt, float(sel.time_s[0]),
                         float(sel.time_s[-1]), f"{path} channel {S.TOPIC_MEMS}",
@@ -129,8 +208,9 @@ def _from_bench_log(path: Path, segment: str | None) -> StaticRecord:
 def load_static_record(path: str | os.PathLike, start_s: float | None = None,
                        end_s: float | None = None, segment: str | None = None
                        ) -> StaticRecord:
-    """Static data from a drive log (the span ``start_s``..``end_s``, default: the part
-    before the reference starts moving) or a bench log (segment ``segment``, default: the
+    """Static data from a drive log (the span ``start_s``..``end_s``; a bound not given
+    comes from the static span found in the data, ``static_spans``: the longest, or the one
+    holding the bound that is given) or a bench log (segment ``segment``, default: the
     longest static one)."""
     path = Path(path)
     try:

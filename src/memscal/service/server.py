@@ -531,7 +531,17 @@ class Service:
         return self._status(job)
 
     def _status(self, job: dict) -> dict:
-        return dict(job, instance=self.instance)
+        """The job row, and for a finished job its result's verdict (report.quality)."""
+        out = dict(job, instance=self.instance)
+        if job["state"] == "done":
+            res = self.jobs.result(job["id"])
+            try:
+                q = json.loads(res["coefficients"]).get("report", {}).get("quality")
+            except (TypeError, ValueError, AttributeError):
+                q = None
+            if q:
+                out["quality"] = {"verdict": q.get("verdict"), "reasons": q.get("reasons")}
+        return out
 
     def _job_request(self, job_id: str, what: str):
         job = self.jobs.job(job_id)

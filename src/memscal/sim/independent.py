@@ -187,6 +187,12 @@ class IndependentConfig:
     reference_imu_outages: tuple[tuple[float, float], ...] = ()
     mems_dropouts: tuple[tuple[float, float], ...] = ()
     unit_serial: str = "SIM-IND-0001"
+    #: the unit's white noise instead of the profile's (rad/sqrt(s), m/s/sqrt(s))
+    gyro_noise_density: float | None = None
+    accel_noise_density: float | None = None
+    #: the log's factory coefficients carry the unit's noise and drift model (False: a log
+    #: that says nothing about its noise)
+    factory_noise: bool = True
 
     def describe(self) -> dict:
         d = asdict(self)
@@ -299,6 +305,7 @@ def simulate_independent(cfg: IndependentConfig,
     starts = cfg.mems.sample_starts(end)
     dth_b, dv_b = _stream_truth(kin, starts, cfg, lever if np.any(lever) else None)
     dth_true, dv_true = dth_b @ c_true, dv_b @ c_true          # rows: C_true^T x
+    prof = _with_noise(prof, cfg.gyro_noise_density, cfg.accel_noise_density)
     truth = profiles.draw_truth(prof, rng_unit, cfg.unit_serial)
     dt = np.diff(starts)
     gdrift = _drift_over_samples(truth.gyro, starts, end, rng_mems)
@@ -379,8 +386,13 @@ def simulate_independent(cfg: IndependentConfig,
                      np.full((int(gk.sum()), 3), rp.gnss_vel_sigma_m_s))
     timings["reference"] = _time.perf_counter() - t0
 
-    factory = None if cfg.profile == "gkv10" else profiles.factory_prior(
-        prof, cfg.unit_serial).to_json()
+    factory = None
+    if cfg.profile != "gkv10":
+        fp = profiles.factory_prior(prof, cfg.unit_serial)
+        if not cfg.factory_noise:
+            for sc in (fp.gyro, fp.accel):
+                sc.noise_density, sc.gauss_markov = None, None
+        factory = fp.to_json()
     delay = cfg.mems.stamp_delay_s
     meta = LogMetadata(
         unit_serial=cfg.unit_serial, imu_model=prof.imu_model, mems_rate_hz=cfg.mems.rate_hz,
@@ -405,6 +417,16 @@ def simulate_independent(cfg: IndependentConfig,
     timings["total"] = _time.perf_counter() - t_start
     report("done", 1.0)
     return SimulationResult(log, eff, traj_ref, drive, drifts, timings)
+
+
+def _with_noise(prof: profiles.UnitProfile, gyro: float | None, accel: float | None):
+    from dataclasses import replace
+
+    if gyro is not None:
+        prof = replace(prof, gyro=replace(prof.gyro, noise_density=float(gyro)))
+    if accel is not None:
+        prof = replace(prof, accel=replace(prof.accel, noise_density=float(accel)))
+    return prof
 
 
 def _declared_offset(declare: bool | float, true_offset_s: float) -> float | None:
