@@ -12,7 +12,8 @@ sits well below 1), so:
   assumes: the sigmas are not to be trusted);
 - ``warn``: a family above WARN_CHI2_PER_DIM, or above its chi-square 99.9 % point where it
   has few dimensions; a reference family below PESSIMISTIC_CHI2_PER_DIM (the reference
-  reports larger errors than it has: sigmas pessimistic); more than GATE_WARN_FRACTION of
+  reports larger errors than it has: sigmas pessimistic; not where the reference model was
+  adapted to the residuals); more than GATE_WARN_FRACTION of
   a filter observation type rejected by its gate;
 - ``pass`` otherwise.
 
@@ -36,6 +37,10 @@ GATE_WARN_FRACTION = 0.01
 MIN_DIM = 100
 
 REFERENCE_FAMILIES = ("reference_pose", "reference_velocity", "position", "velocity")
+#: The Gauss-Markov part of an adapted reference model (memscal.graph.reference_fit): its
+#: presence means the reference families' sigmas were fitted to the residuals, so a low
+#: chi2/dim there is their white part, not a pessimistic model.
+ADAPTED_FAMILY = "reference_error_gm"
 
 _CAUSES = {
     "reference_pose": "the reference's position/attitude errors are larger or less "
@@ -59,6 +64,7 @@ _CAUSES = {
     "reference_imu_bias_prior": "the reference IMU's bias is outside its navigation-grade "
                                 "prior",
     "drift": "the drift (Gauss-Markov) model is too tight",
+    "reference_error_gm": "the reference's adapted Gauss-Markov error model is too tight",
     "standstill": "the car moved while taken as standing",
 }
 
@@ -94,7 +100,8 @@ def assess(families: dict[str, dict], gating: dict[str, dict] | None = None,
             level = max(level, 1)
             reasons.append(f"{name}: chi2/dim {r:.2f} above what its {dim} dimensions allow "
                            f"({cause})")
-        elif name in REFERENCE_FAMILIES and r < PESSIMISTIC_CHI2_PER_DIM and dim >= MIN_DIM:
+        elif (name in REFERENCE_FAMILIES and r < PESSIMISTIC_CHI2_PER_DIM and dim >= MIN_DIM
+              and ADAPTED_FAMILY not in families):
             level = max(level, 1)
             reasons.append(f"{name}: chi2/dim {r:.2f} < {PESSIMISTIC_CHI2_PER_DIM:g}: the "
                            "reference's errors are smaller than its sigmas say; the result's "

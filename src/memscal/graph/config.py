@@ -35,6 +35,15 @@ class SmootherConfig:
     increments off then leaves absolute, inflated reference factors only.
 
     Reference attitude (``use_attitude``): None (default) uses it only when the graph has
+    Adaptation (``adapt_reference_errors``): after the solve, each reference family's white
+    level and Gauss-Markov sigma and tau are fitted to its residuals (memscal.graph.
+    reference_fit) and the graph is solved again with them, the Gauss-Markov part as
+    variables, up to ``adapt_rounds`` times until the model changes by less than 15 %.
+    "auto" (default) adapts only when the data contradict the assumed model: a reference
+    family's chi2/dim above memscal.quality's warn limit or below its pessimistic limit;
+    True always, False never. The report gives the assumed and the used model
+    (``report["reference_model"]``).
+
     no reference IMU increments, where it carries the increment information; True or False
     force it. A reference INS computes its attitude from the same IMU whose increments the
     graph already holds, so its attitude errors are not independent of that IMU's bias, as
@@ -86,6 +95,17 @@ class SmootherConfig:
     reference_vel_tau_s: float = REF.VEL_TAU_S
     reference_att_tau_s: float = REF.ATT_TAU_S
     # white parts of the reference errors (rounding, interpolation, time tagging)
+    # the reported (or default) sigmas times these are the Gauss-Markov part; times the
+    # white scales the white part (memscal.graph.reference_fit sets both from the residuals
+    # when ``adapt_reference_errors``; a tau <= 1 ms makes a family's factors absolute)
+    reference_att_sigma_scale: float = 1.0
+    reference_pos_sigma_scale: float = 1.0
+    reference_vel_sigma_scale: float = 1.0
+    reference_att_white_scale: float = 0.0
+    reference_pos_white_scale: float = 0.0
+    reference_vel_white_scale: float = 0.0
+    adapt_reference_errors: bool | str = "auto"
+    adapt_rounds: int = 4
     reference_att_floor_rad: float = 1e-6
     reference_pos_floor_m: float = REF.POS_FLOOR_M
     reference_vel_floor_m_s: float = REF.VEL_FLOOR_M_S

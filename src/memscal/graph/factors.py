@@ -327,6 +327,75 @@ def reference_velocity_gm_factor(k: int, vel_i, vel_j, phi_vel: float, w_vel_e,
                   sigmas=np.ones(3))
 
 
+def EA(k: int) -> int:
+    """Key of the reference's Gauss-Markov attitude error at keyframe k (ECEF, rad)."""
+    return gtsam.symbol("e", k)
+
+
+def EP(k: int) -> int:
+    """Key of the reference's Gauss-Markov position error at keyframe k (ECEF, m)."""
+    return gtsam.symbol("n", k)
+
+
+def EV(k: int) -> int:
+    """Key of the reference's Gauss-Markov velocity error at keyframe k (ECEF, m/s)."""
+    return gtsam.symbol("w", k)
+
+
+def reference_pose_observation(k: int, xhat: gtsam.Pose3, rot, pos, w_att_e, w_pos_e,
+                               use_attitude: bool, use_position: bool):
+    """Reference attitude and position at keyframe k whose errors are a Gauss-Markov part
+    (the variables EA(k), EP(k)) plus white noise (whitening w_att_e, w_pos_e, ECEF):
+    ``Log(R_ref R^T) - EA(k)`` and ``p_ref - p - EP(k)`` are white. Linearized at xhat as
+    reference_pose_gm_factor, the error variables at zero."""
+    r = xhat.rotation().matrix()
+    a_x, a_e, a_p, b = [], [], [], []
+    if use_attitude:
+        e = gtsam.Rot3.Logmap(gtsam.Rot3(rot @ r.T))
+        blk = np.zeros((3, 6))
+        blk[:, :3] = -w_att_e @ r
+        a_x.append(blk)
+        a_e.append(-w_att_e)
+        a_p.append(np.zeros((3, 3)))
+        b.append(-w_att_e @ e)
+    if use_position:
+        blk = np.zeros((3, 6))
+        blk[:, 3:] = -w_pos_e @ r
+        a_x.append(blk)
+        a_e.append(np.zeros((3, 3)))
+        a_p.append(-w_pos_e)
+        b.append(-w_pos_e @ (np.asarray(pos) - xhat.translation()))
+    n = 3 * len(b)
+    lin = gtsam.Values()
+    lin.insert(X(k), xhat)
+    terms = [X(k), np.vstack(a_x)]
+    if use_attitude:
+        terms += [EA(k), np.vstack(a_e)]
+        lin.insert(EA(k), np.zeros(3))
+    if use_position:
+        terms += [EP(k), np.vstack(a_p)]
+        lin.insert(EP(k), np.zeros(3))
+    jf = gtsam.JacobianFactor(*terms, np.concatenate(b), gtsam.noiseModel.Unit.Create(n))
+    return gtsam.LinearContainerFactor(jf, lin)
+
+
+def reference_velocity_observation(k: int, vel, w_vel_e):
+    """Reference velocity at keyframe k: ``v_ref - V(k) - EV(k)`` white (whitening
+    w_vel_e, ECEF); exactly linear."""
+    return linear((V(k), w_vel_e), (EV(k), w_vel_e), rhs=w_vel_e @ np.asarray(vel),
+                  sigmas=np.ones(3))
+
+
+def gauss_markov_step(key_i: int, key_j: int, phi: float, w_q):
+    """``g_j - phi g_i`` white (whitening w_q of its covariance (1 - phi^2) Sigma)."""
+    return linear((key_i, phi * w_q), (key_j, -w_q), rhs=np.zeros(3), sigmas=np.ones(3))
+
+
+def gauss_markov_start(key: int, w_s):
+    """The stationary prior of a Gauss-Markov error (whitening w_s of Sigma)."""
+    return linear((key, w_s), rhs=np.zeros(3), sigmas=np.ones(3))
+
+
 def S(k: int) -> int:
     """Key of the anchor pose of the stretch at rest that starts at keyframe k."""
     return gtsam.symbol("s", k)

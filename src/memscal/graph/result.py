@@ -240,6 +240,14 @@ def _time_offset_report(smoother, c: np.ndarray, sig: np.ndarray) -> dict:
             "prior_sigma_s": float(smoother.prior.sigma[fx.SL_TAU][0]),
             "meaning": "t_mems + total = t_reference for the same motion (the metadata's "
                        "mems_time_offset_s convention)"}
+    rm = report.get("reference_model")
+    if rm and rm["adapted"]:
+        used = rm["used"]
+        words = "; ".join(f"{f} x{u['gm_sigma_scale']:.2g} Gauss-Markov (tau {u['tau_s']:.0f} s)"
+                          f" + x{u['white_sigma_scale']:.2g} white" for f, u in used.items()
+                          if f in (rm["rounds"][-1]["fits"] if rm["rounds"] else {}))
+        out.append(("info", f"reference error model adapted to the residuals ({rm['why']}): "
+                    f"{words} of the reported sigmas (report.reference_model)"))
 
 
 def _timing_report(smoother, m: dict) -> dict:

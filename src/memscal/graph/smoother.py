@@ -28,7 +28,7 @@ import numpy as np
 from memscal.coefficients import CoefficientSet
 from memscal.errors import MemscalError
 from memscal.graph import factors as fx
-from memscal.graph import problem
+from memscal.graph import problem, reference_fit
 from memscal.graph._kernels import interval_subdeltas
 from memscal.graph.config import SmootherConfig
 from memscal.graph.prior import CalibrationPrior
@@ -126,6 +126,26 @@ def _interval_rows(m: dict) -> np.ndarray:
 
 def _interval_of_row(row: np.ndarray) -> dict:
     return {"u_a": row[0:3], "u_g": row[3:6], "du_a": row[6:9], "du_g": row[9:12]}
+
+
+def _differenced_cov(phi: np.ndarray, cov: np.ndarray, gm_scale: float, white_scale: float,
+                     floor: float) -> np.ndarray:
+    """Covariance of e(k+1) - phi e(k) for a reference error e = g + w: the Gauss-Markov
+    part's innovation (1 - phi^2) s_g^2 S plus the white part (reported-relative and
+    floor) of both samples, (1 + phi^2) (s_w^2 S + floor^2 I). cov: (K, 3, 3) reported."""
+    p2 = (phi**2)[:, None, None]
+    white = white_scale**2 * cov + floor**2 * np.eye(3)[None]
+    return (1.0 - p2) * gm_scale**2 * cov + (1.0 + p2) * white
+
+
+def _absolute_scale(gm_ref: bool, tau_over_dt: float, gm_scale: float,
+                    white_scale: float) -> float:
+    """Variance factor of an absolute reference factor: the stationary prior of the first
+    keyframe (Gauss-Markov model, s_g^2 + s_w^2), or every keyframe's factor inflated by
+    tau / dt (the "inflated" model)."""
+    if gm_ref:
+        return gm_scale**2 + white_scale**2
+    return max(1.0, tau_over_dt) * gm_scale**2 + white_scale**2
 
 
 def _check_increasing(name: str, rec, buf: _Buffer) -> None:
@@ -435,7 +455,10 @@ class Smoother:
             if init is None:
                 values.insert(fx.X(k), gtsam.Pose3(gtsam.Rot3(refk.rot_eb[j]), refk.pos_e[j]))
                 values.insert(fx.V(k), refk.vel_e[j])
-        self._reference_factors(lo, start, n_kf, m, first, init, add)
+        if cfg.reference_error_model == "augmented":
+            self._augmented_reference_factors(lo, start, n_kf, m, first, values, add)
+        else:
+            self._reference_factors(lo, start, n_kf, m, first, init, add)
         self._standstill(lo, start, n_kf, m, values, first, init is not None, add)
         if first:
             if init is None:
@@ -510,9 +533,67 @@ class Smoother:
         return graph, values, kinds, _interval(m, n_int - 1)
 
     def _gauss_markov_reference(self) -> bool:
-        """Differenced Gauss-Markov reference factors; without the increment information
-        (``use_increments`` off) only absolute, inflated ones remain."""
-        return self.cfg.reference_error_model == "gauss_markov" and self.cfg.use_increments
+        """Gauss-Markov reference factors (differenced, or with the error as a variable:
+        "augmented"); without the increment information (``use_increments`` off) only
+        absolute, inflated ones remain."""
+        return (self.cfg.reference_error_model in ("gauss_markov", "augmented")
+                and self.cfg.use_increments)
+
+    def _augmented_reference_factors(self, lo: int, start: int, n_kf: int, m: dict,
+                                     first: bool, values: gtsam.Values, add) -> None:
+        """Reference errors as a Gauss-Markov part g (variables EA, EP, EV per reference
+        keyframe: stationary prior at the first, ``g_j - phi g_i`` over the time between
+        consecutive ones) plus a white part in each keyframe's observation. Exact for the
+        sum of both, which differencing is not (it makes the white part a random walk);
+        what the adapted model (memscal.graph.reference_fit) is solved with."""
+        cfg, refk = self.cfg, m["ref"]
+        use_att = cfg.attitude_used("rimu_w" in m)
+        if first:
+            self._prev_ref = None
+        prev = self._prev_ref
+        eye = np.eye(3)
+        fams = {"att": (use_att, fx.EA, refk.att_cov_e, cfg.reference_att_sigma_scale,
+                        cfg.reference_att_white_scale, cfg.reference_att_floor_rad,
+                        cfg.reference_att_tau_s),
+                "pos": (cfg.use_position, fx.EP, refk.pos_cov_e, cfg.reference_pos_sigma_scale,
+                        cfg.reference_pos_white_scale, cfg.reference_pos_floor_m,
+                        cfg.reference_pos_tau_s),
+                "vel": (cfg.use_velocity, fx.EV, refk.vel_cov_e, cfg.reference_vel_sigma_scale,
+                        cfg.reference_vel_white_scale, cfg.reference_vel_floor_m_s,
+                        cfg.reference_vel_tau_s)}
+        for j in range(start, n_kf):
+            if not m["on_ref"][j]:
+                continue
+            k, t = lo + j, float(m["times"][j])
+            white = {}
+            for f, (used, key, cov, s_g, s_w, floor, tau) in fams.items():
+                if not used:
+                    continue
+                if not values.exists(key(k)):
+                    values.insert(key(k), np.zeros(3))
+                # a Gauss-Markov part of at least 1 % of the reported sigma keeps it defined
+                gm = max(s_g, 0.01) ** 2 * cov[j]
+                white[f] = fx.whitening(s_w**2 * cov[j] + floor**2 * eye)
+                if prev is None:
+                    add(fx.gauss_markov_start(key(k), fx.whitening(gm)), "reference_error_gm")
+                else:
+                    phi = float(np.exp(-(t - prev["t"]) / max(tau, 1e-9)))
+                    add(fx.gauss_markov_step(key(prev["k"]), key(k), phi,
+                                             fx.whitening((1.0 - phi**2) * gm + 1e-30 * eye)),
+                        "reference_error_gm")
+            if use_att or cfg.use_position:
+                key = fx.X(k)
+                xhat = (values.atPose3(key) if values.exists(key) else
+                        gtsam.Pose3(gtsam.Rot3(refk.rot_eb[j]), refk.pos_e[j]))
+                add(fx.reference_pose_observation(k, xhat, refk.rot_eb[j], refk.pos_e[j],
+                                                  white.get("att", eye), white.get("pos", eye),
+                                                  use_att, cfg.use_position),
+                    "reference_pose")
+            if cfg.use_velocity:
+                add(fx.reference_velocity_observation(k, refk.vel_e[j], white["vel"]),
+                    "reference_velocity")
+            prev = {"k": k, "t": t}
+        self._prev_ref = prev
 
     def _reference_factors(self, lo: int, start: int, n_kf: int, m: dict, first: bool,
                            init: gtsam.Values | None, add) -> None:
@@ -541,14 +622,18 @@ class Smoother:
             pa = np.exp(-dt / cfg.reference_att_tau_s)
             pp = np.exp(-dt / cfg.reference_pos_tau_s)
             pv = np.exp(-dt / cfg.reference_vel_tau_s)
-            # plus the white floors of the differenced (two-sample) observation
-            eye = np.eye(3)[None]
-            w_att = fx.whitening((1.0 - pa**2)[:, None, None] * refk.att_cov_e[jj]
-                                 + eye * 2.0 * cfg.reference_att_floor_rad**2)
-            w_pos = fx.whitening((1.0 - pp**2)[:, None, None] * refk.pos_cov_e[jj]
-                                 + eye * 2.0 * cfg.reference_pos_floor_m**2)
-            w_vel = fx.whitening((1.0 - pv**2)[:, None, None] * refk.vel_cov_e[jj]
-                                 + eye * 2.0 * cfg.reference_vel_floor_m_s**2)
+            w_att = fx.whitening(_differenced_cov(pa, refk.att_cov_e[jj],
+                                                  cfg.reference_att_sigma_scale,
+                                                  cfg.reference_att_white_scale,
+                                                  cfg.reference_att_floor_rad))
+            w_pos = fx.whitening(_differenced_cov(pp, refk.pos_cov_e[jj],
+                                                  cfg.reference_pos_sigma_scale,
+                                                  cfg.reference_pos_white_scale,
+                                                  cfg.reference_pos_floor_m))
+            w_vel = fx.whitening(_differenced_cov(pv, refk.vel_cov_e[jj],
+                                                  cfg.reference_vel_sigma_scale,
+                                                  cfg.reference_vel_white_scale,
+                                                  cfg.reference_vel_floor_m_s))
 
         def xhat(d):
             key = fx.X(d["k"])
@@ -571,9 +656,15 @@ class Smoother:
                         "reference_velocity")
             else:
                 # stationary prior of the first keyframe, or (inflated model) every keyframe
-                f_att = 1.0 if gm_ref else max(1.0, cfg.reference_att_tau_s / kdt)
-                f_pos = 1.0 if gm_ref else max(1.0, cfg.reference_pos_tau_s / kdt)
-                f_vel = 1.0 if gm_ref else max(1.0, cfg.reference_vel_tau_s / kdt)
+                f_att = _absolute_scale(gm_ref, cfg.reference_att_tau_s / kdt,
+                                        cfg.reference_att_sigma_scale,
+                                        cfg.reference_att_white_scale)
+                f_pos = _absolute_scale(gm_ref, cfg.reference_pos_tau_s / kdt,
+                                        cfg.reference_pos_sigma_scale,
+                                        cfg.reference_pos_white_scale)
+                f_vel = _absolute_scale(gm_ref, cfg.reference_vel_tau_s / kdt,
+                                        cfg.reference_vel_sigma_scale,
+                                        cfg.reference_vel_white_scale)
                 if use_att or cfg.use_position:
                     att = refk.att_cov_b[j] * f_att if use_att else np.eye(3) * 1e4
                     pos = refk.pos_cov_b[j] * f_pos if cfg.use_position else np.eye(3) * 1e12
@@ -752,6 +843,45 @@ class Smoother:
         return problem.AttitudeErrors(kf.time_s.copy(),
                                       np.einsum("kji,kj->ki", refk.c_en, eps))
 
+    def _contradicted(self, graph, est, kinds) -> str | None:
+        """Why the data contradict the assumed reference error model (a reference family's
+        chi2/dim outside memscal.quality's limits), or None."""
+        from memscal import quality
+        from memscal.graph.result import _residuals
+
+        for name, r in _residuals(graph, est, kinds).items():
+            if name not in quality.REFERENCE_FAMILIES or r["dim"] < quality.MIN_DIM:
+                continue
+            if not (quality.PESSIMISTIC_CHI2_PER_DIM <= r["chi2_per_dim"]
+                    <= quality.WARN_CHI2_PER_DIM):
+                return f"{name} chi2/dim {r['chi2_per_dim']:.2f} under the assumed model"
+        return None
+
+    def _relinearize(self, est, lin: _Lin, c_lin: np.ndarray, sigma: np.ndarray,
+                     history: list[dict], rnd: int):
+        """Full relinearization passes of the whole log under the current configuration
+        until a pass moves no calibration variable by convergence_sigma."""
+        for _ in range(max(1, self.cfg.outer_iterations)):
+            # start from the previous poses, velocities and calibration
+            graph, values, kinds, m = self._full_graph(lin, init=est)
+            est, cov_of = self._solve(graph, values)
+            c = est.atVector(fx.C_KEY)
+            moved = float(np.max(np.abs(c - c_lin) / np.maximum(sigma, 1e-300)))
+            history.append({"iteration": len(history) + 1, "reference_round": rnd,
+                            "max_move_sigma": moved, "error": graph.error(est)})
+            self.progress("relinearizing",
+                          min(0.99, 0.8 + 0.2 * len(history) /
+                              (self.cfg.outer_iterations * (1 + self.cfg.adapt_rounds))),
+                          PartialEstimate(float(self.kf.time_s[-1]), self.kf.size, c, sigma))
+            n_int = self.kf.size - 1
+            self._u = _interval_rows(m)
+            lin = _Lin.from_c(c, self._drift_series(est, [(0, n_int, lin)]),
+                              self._attitude_errors(est))
+            c_lin = c
+            if moved < self.cfg.convergence_sigma:
+                break
+        return est, cov_of, graph, kinds, m, lin, c_lin
+
     def finish(self):
         """Process the rest of the data, then relinearize fully; returns CalibrationResult."""
         from memscal.graph.result import CalibrationResult
@@ -774,22 +904,36 @@ class Smoother:
                               if k == (0, n_int)}
         self._split_cache = {}
         lin = _Lin.from_c(c_lin, drift, self._attitude_errors(est))
-        for it in range(max(1, self.cfg.outer_iterations)):
-            # start from the previous poses, velocities and calibration
-            graph, values, kinds, m = self._full_graph(lin, init=est)
-            est, cov_of = self._solve(graph, values)
-            c = est.atVector(fx.C_KEY)
-            moved = float(np.max(np.abs(c - c_lin) / np.maximum(sigma, 1e-300)))
-            history.append({"iteration": it + 1, "max_move_sigma": moved,
-                            "error": graph.error(est)})
-            self.progress("relinearizing", 0.8 + 0.2 * (it + 1) / self.cfg.outer_iterations,
-                          PartialEstimate(float(self.kf.time_s[-1]), n_int + 1, c, sigma))
-            self._u = _interval_rows(m)
-            lin = _Lin.from_c(c, self._drift_series(est, [(0, n_int, lin)]),
-                              self._attitude_errors(est))
-            c_lin = c
-            if moved < self.cfg.convergence_sigma:
+        assumed = reference_fit.model_of(self.cfg)
+        self.reference_rounds: list[dict] = []
+        adapt = bool(self._gauss_markov_reference() and self.cfg.adapt_reference_errors)
+        rng = np.random.default_rng(20261217)    # posterior draws: the same log, the same fit
+        rounds = max(0, self.cfg.adapt_rounds) if adapt else 0
+        why = None
+        for rnd in range(rounds + 1):
+            est, cov_of, graph, kinds, m, lin, c_lin = self._relinearize(
+                est, lin, c_lin, sigma, history, rnd)
+            if rnd == 0 and adapt:
+                why = self._contradicted(graph, est, kinds)
+                if self.cfg.adapt_reference_errors == "auto" and why is None:
+                    adapt = False
+            if rnd == rounds or not adapt:
                 break
+            used = {"att": self.cfg.attitude_used("rimu_w" in m),
+                    "pos": self.cfg.use_position, "vel": self.cfg.use_velocity}
+            fits, how = reference_fit.fit_all(est, m, used, self.cfg, graph, cov_of, rng)
+            new_cfg = reference_fit.to_config(self.cfg, fits)
+            moved = reference_fit.changed(reference_fit.model_of(self.cfg),
+                                          reference_fit.model_of(new_cfg))
+            self.reference_rounds.append({"round": rnd + 1, "fits": reference_fit.describe(fits),
+                                          "model_change": moved, "moments_from": how})
+            if moved < reference_fit.ADAPT_TOLERANCE:
+                break
+            self.cfg = new_cfg
+        self.reference_model = {"assumed": assumed,
+                                "used": reference_fit.model_of(self.cfg),
+                                "adapted": adapt, "why": why,
+                                "rounds": self.reference_rounds}
         cov = cov_of(fx.C_KEY)
         rb_cov = cov_of(fx.RB_KEY) if est.exists(fx.RB_KEY) else None
         self.timings["final"] = time.perf_counter() - t0
