@@ -428,7 +428,7 @@ def test_cli_on_a_log_file(tmp_path):
     assert "gating" in proc.stdout
     b = load_coefficients(tmp_path / "b.json")
     assert b.report["ekf"]["gating"]["theta"]["used"] is False
-    assert b.report["ekf"]["prior_source"] == "factory file"
+    assert b.report["ekf"]["prior_source"].startswith("factory file")
     assert b.report["ekf"]["update_epochs"] > 2 * c.report["ekf"]["update_epochs"] - 5
     # errors: one clear message, exit 2
     proc = _run_cli(tmp_path / "missing.mcap", "-o", tmp_path / "x.json")

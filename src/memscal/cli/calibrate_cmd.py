@@ -59,6 +59,19 @@ def register(sub) -> None:
     p.add_argument("--stamps-as-logged", action="store_true",
                    help="use the IMU stamps as logged, not regularized against the sample "
                         "counter (docs/timing.md)")
+    p.add_argument("--estimate", metavar="GROUPS",
+                   help="estimate only these parameter groups, comma-separated, holding the "
+                        "rest at the prior (bias, scale, misalignment, drift, time-offset; "
+                        "e.g. bias,misalignment for a bias + small-mounting model); default "
+                        "all")
+    p.add_argument("--auto-hold", action="store_true",
+                   help="hold the matrix element of every bias/matrix pair the drive cannot "
+                        "separate (|correlation| > 0.95: on a car drive the accelerometer "
+                        "biases against the gravity column) and solve again")
+    p.add_argument("--adapt-reference", choices=("auto", "always", "never"), default="auto",
+                   help="fit the reference's error model (white and Gauss-Markov parts per "
+                        "family) to the residuals and solve again: auto (default) when the "
+                        "data contradict the assumed model, always, or never")
     p.add_argument("--solver", choices=("isam2", "lm"), default="isam2",
                    help="solver of the final relinearization passes (default isam2, QR)")
     p.add_argument("--truth", metavar="TRUTH.json",
@@ -74,6 +87,7 @@ def register(sub) -> None:
 
 def run(args) -> int:
     from memscal.graph import calibrate_file
+    from memscal.graph.groups import parse_groups
     from memscal.graph.result import compare_with_truth
 
     cfg = SmootherConfig(keyframe_dt_s=args.keyframe_dt, chunk_keyframes=args.chunk,
@@ -84,7 +98,11 @@ def run(args) -> int:
                          use_position=not args.no_position,
                          use_standstill=args.standstill, final_solver=args.solver,
                          estimate_time_offset=not args.no_time_offset,
-                         regularize_stamps=not args.stamps_as_logged)
+                         regularize_stamps=not args.stamps_as_logged,
+                         estimate_groups=parse_groups(args.estimate) if args.estimate
+                         else None, auto_hold=args.auto_hold,
+                         adapt_reference_errors={"auto": "auto", "always": True,
+                                                 "never": False}[args.adapt_reference])
     factory = load_coefficients(args.factory) if args.factory else None
     truth = load_coefficients(args.truth) if args.truth else None
     noise = None
@@ -133,8 +151,18 @@ def _print_summary(result, truth, elapsed, args) -> None:
     print(np.array2string(c[fx.SL_KG].reshape(3, 3) * 1e6, precision=1))
     print("accel matrix, ppm / urad:")
     print(np.array2string(c[fx.SL_KA].reshape(3, 3) * 1e6, precision=1))
-    weak = result.report["observability"]["poorly_determined"]
+    obs, est = result.report["observability"], result.report["estimated"]
+    held = set(est["held_at_prior"])
+    weak = [n for n in obs["poorly_determined"] if n not in held]
     print(f"poorly determined (posterior/prior sigma > 0.5): {', '.join(weak) or 'none'}")
+    if held:
+        print(f"held at the prior (not estimated): {', '.join(est['held_at_prior'])}; the "
+              "sigmas above are conditional on them")
+    for pair in obs["correlated_pairs"]:
+        if pair["matrix"] not in held:
+            print(f"not separable by this drive: {pair['bias']} and {pair['matrix']} "
+                  f"(correlation {pair['correlation']:+.3f}; --auto-hold holds the matrix "
+                  "element)")
     ss = result.report["standstill"]
     if ss["used"]:
         print(f"standstill: {ss['stretches']} stretches at rest, {ss['seconds']:.0f} s")

@@ -44,6 +44,7 @@ from numba import njit
 from memscal import reference_model as REF
 from memscal.coefficients import CoefficientSet, GaussMarkov, SensorCoefficients
 from memscal.errors import MemscalError
+from memscal.imu_models import UNKNOWN
 from memscal.io.records import CalibrationLog, ImuSamples
 from memscal.nav import earth, increments, strapdown, transform
 from memscal.nav.epochs import outages, select_epochs
@@ -105,11 +106,12 @@ class EkfConfig:
     ref_gyro_arw: float = REF.GYRO_ARW_RAD_SQRT_S
     ref_accel_bias_sigma_m_s2: float = REF.ACCEL_BIAS_SIGMA_M_S2
     ref_accel_vrw: float = REF.ACCEL_VRW_M_S_SQRT_S
-    # MEMS prior defaults (no factory information)
-    default_gyro_bias_sigma_rad_s: float = 10.0 * _DEG_H
-    default_gyro_matrix_sigma: float = 3e-3
-    default_accel_bias_sigma_m_s2: float = 5.0 * _MG
-    default_accel_matrix_sigma: float = 3e-3
+    # MEMS prior defaults (no factory information, no known IMU model): a unit nobody
+    # describes, memscal.imu_models.UNKNOWN (the smoother's defaults)
+    default_gyro_bias_sigma_rad_s: float = UNKNOWN.gyro.bias_sigma
+    default_gyro_matrix_sigma: float = UNKNOWN.gyro.scale_sigma
+    default_accel_bias_sigma_m_s2: float = UNKNOWN.accel.bias_sigma
+    default_accel_matrix_sigma: float = UNKNOWN.accel.scale_sigma
     default_gyro_gm_sigma_rad_s: float = 0.1 * _DEG_H
     default_accel_gm_sigma_m_s2: float = 0.05 * _MG
     default_gm_tau_s: float = 600.0
@@ -164,17 +166,16 @@ def resolve_prior(log: CalibrationLog, factory: CoefficientSet | None = None,
     """The prior: a factory file (its coefficients are the prior mean of the errors remaining
     in the logged data, its sigmas the uncertainty), else the log's metadata
     ``factory_coefficients`` (already applied by the unit: prior mean zero, its sigmas), else
-    the documented defaults (raw data: mean zero, ``EkfConfig.default_*``)."""
+    the data-sheet profile of the log's imu_model, else the documented defaults (raw data:
+    mean zero, ``EkfConfig.default_*``): the smoother's order (memscal.graph.prior)."""
+    from memscal.graph.prior import prior_document
+
     cfg = config or EkfConfig()
     used: list[str] = []
-    if factory is not None:
-        src, coeffs, zero_mean = "factory file", factory, False
-    elif log.metadata.factory_coefficients is not None:
-        src = "log metadata factory_coefficients (already applied; prior mean zero)"
-        coeffs, zero_mean = CoefficientSet.from_json(log.metadata.factory_coefficients,
-                                                     "log metadata factory_coefficients"), True
-    else:
-        src, coeffs, zero_mean = "defaults (no factory information)", CoefficientSet(), True
+    coeffs, mean_from_doc, src = prior_document(factory, log.metadata)
+    zero_mean = not mean_from_doc
+    if coeffs is None:
+        coeffs = CoefficientSet()
 
     def triad(sc: SensorCoefficients, name: str, bias_s: float, mat_s: float, gm_s: float,
               noise_d: float):

@@ -8,6 +8,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from memscal import reference_model as REF
+from memscal.imu_models import UNKNOWN
 
 
 @dataclass
@@ -34,7 +35,6 @@ class SmootherConfig:
     ``"inflated"`` as relative factors of error sigma * sqrt(2 dt / tau)); switching the
     increments off then leaves absolute, inflated reference factors only.
 
-    Reference attitude (``use_attitude``): None (default) uses it only when the graph has
     Adaptation (``adapt_reference_errors``): after the solve, each reference family's white
     level and Gauss-Markov sigma and tau are fitted to its residuals (memscal.graph.
     reference_fit) and the graph is solved again with them, the Gauss-Markov part as
@@ -44,6 +44,7 @@ class SmootherConfig:
     True always, False never. The report gives the assumed and the used model
     (``report["reference_model"]``).
 
+    Reference attitude (``use_attitude``): None (default) uses it only when the graph has
     no reference IMU increments, where it carries the increment information; True or False
     force it. A reference INS computes its attitude from the same IMU whose increments the
     graph already holds, so its attitude errors are not independent of that IMU's bias, as
@@ -94,7 +95,6 @@ class SmootherConfig:
     reference_pos_tau_s: float = REF.POS_TAU_S
     reference_vel_tau_s: float = REF.VEL_TAU_S
     reference_att_tau_s: float = REF.ATT_TAU_S
-    # white parts of the reference errors (rounding, interpolation, time tagging)
     # the reported (or default) sigmas times these are the Gauss-Markov part; times the
     # white scales the white part (memscal.graph.reference_fit sets both from the residuals
     # when ``adapt_reference_errors``; a tau <= 1 ms makes a family's factors absolute)
@@ -106,6 +106,7 @@ class SmootherConfig:
     reference_vel_white_scale: float = 0.0
     adapt_reference_errors: bool | str = "auto"
     adapt_rounds: int = 4
+    # white parts of the reference errors (rounding, interpolation, time tagging)
     reference_att_floor_rad: float = 1e-6
     reference_pos_floor_m: float = REF.POS_FLOOR_M
     reference_vel_floor_m_s: float = REF.VEL_FLOOR_M_S
@@ -127,15 +128,23 @@ class SmootherConfig:
     standstill_tilt_jitter_rad: float = 1e-3
     standstill_position_jitter_m: float = 2e-3
     standstill_velocity_sigma_m_s: float = 2e-3
-    # used when the factory coefficients give no sigma / drift / noise model
-    default_gyro_bias_sigma_rad_s: float = 1e-4
-    default_accel_bias_sigma_m_s2: float = 0.1
-    default_matrix_sigma: float = 1e-2
-    default_gyro_gm_sigma_rad_s: float = 1e-6
-    default_accel_gm_sigma_m_s2: float = 1e-3
+    # used when the factory coefficients give no sigma / drift / noise model: a unit
+    # nobody describes (memscal.imu_models.UNKNOWN: consumer MEMS, 1 deg/s, 30 mg, 2 %)
+    default_gyro_bias_sigma_rad_s: float = UNKNOWN.gyro.bias_sigma
+    default_accel_bias_sigma_m_s2: float = UNKNOWN.accel.bias_sigma
+    default_matrix_sigma: float = UNKNOWN.gyro.scale_sigma
+    default_gyro_gm_sigma_rad_s: float = UNKNOWN.gyro.gm_sigma
+    default_accel_gm_sigma_m_s2: float = UNKNOWN.accel.gm_sigma
     default_gm_tau_s: float = 300.0
     default_gyro_noise_rad_sqrt_s: float = 1e-4
     default_accel_noise_m_s_sqrt_s: float = 1e-3
+    # the parameter groups estimated (memscal.graph.groups.GROUPS); None: all. The others
+    # are held at the prior (reported as held)
+    estimate_groups: tuple[str, ...] | None = None
+    # hold the matrix element of every bias/matrix pair correlated beyond
+    # memscal.graph.groups.CORRELATION_LIMIT (a car drive: accel bias against the gravity
+    # column) and solve again
+    auto_hold: bool = False
     extra: dict = field(default_factory=dict)
 
     def attitude_used(self, reference_imu_in_graph: bool) -> bool:

@@ -1,12 +1,14 @@
 """The prior of the dynamic calibration: factory coefficients and their uncertainty, the
 drift (Gauss-Markov) and noise model of the unit.
 
-Sources, in order: a factory coefficients file given by the user (the MEMS data are raw: the
-prior mean is that file's coefficients), else the log's ``factory_coefficients`` (already
-applied by the unit: the prior mean is zero and the file's sigmas are the uncertainty of
-what remains), else the configuration's defaults.
+Sources, in order (prior_document): a factory coefficients file given by the user (the MEMS
+data are raw: the prior mean is that file's coefficients), else the log's
+``factory_coefficients`` (already applied by the unit: the prior mean is zero and the file's
+sigmas are the uncertainty of what remains), else the data-sheet profile of the log's
+``imu_model`` (memscal.imu_models, mean zero), else the configuration's defaults, broad
+enough for a consumer MEMS unit nobody describes (memscal.imu_models.UNKNOWN).
 
-Public names: CalibrationPrior.
+Public names: CalibrationPrior, prior_document.
 """
 
 from __future__ import annotations
@@ -15,9 +17,36 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from memscal import imu_models
 from memscal.coefficients import CoefficientSet, SensorCoefficients
 from memscal.graph import factors as fx
+from memscal.graph import groups
 from memscal.io.records import LogMetadata
+
+
+def prior_document(factory: CoefficientSet | None, meta: LogMetadata
+                   ) -> tuple[CoefficientSet | None, bool, str]:
+    """(document, its coefficients are the prior mean, source) of the prior, in order: a
+    factory file of raw data; the log's factory coefficients (applied: mean zero); the
+    data-sheet profile of the log's imu_model (memscal.imu_models: mean zero); None, an
+    unknown unit (the configuration's broad defaults)."""
+    from memscal.noise.auto import IDENTIFIED_KIND
+
+    if factory is not None and factory.source_kind == IDENTIFIED_KIND:
+        return factory, False, f"{factory.source_detail}; noise identified from the log"
+    if factory is not None:
+        detail = factory.source_detail or "factory file"
+        return factory, True, f"factory file (data raw): {detail}"
+    if meta.factory_coefficients is not None:
+        return (CoefficientSet.from_json(meta.factory_coefficients,
+                                         origin="log metadata factory_coefficients"),
+                False, "log metadata (factory applied)")
+    profile = imu_models.lookup(meta.imu_model)
+    if profile is not None:
+        return (imu_models.factory_prior(profile, meta.unit_serial), False,
+                f"IMU model profile {profile.name} (data sheet: {profile.description})")
+    return None, False, "unknown unit: the configuration's broad defaults " \
+                        "(memscal.imu_models.UNKNOWN)"
 
 
 @dataclass
@@ -32,18 +61,17 @@ class CalibrationPrior:
     integration_sigma: float      # m/sqrt(s), position integration of the preintegration
     source: str
     applied: CoefficientSet | None
+    held: list[str]               # elements of C held at the prior (memscal.graph.groups)
+
+    def hold(self, index: int) -> None:
+        """Hold element ``index`` of C at its prior mean from now on."""
+        self.sigma[index] *= groups.HELD_FRACTION
+        self.held.append(fx.C_NAMES[index])
 
     @classmethod
     def from_sources(cls, meta: LogMetadata, factory: CoefficientSet | None, cfg):
-        applied = None
-        if factory is not None:
-            doc, mean_from_doc, source = factory, True, "factory file (data raw)"
-        elif meta.factory_coefficients is not None:
-            applied = CoefficientSet.from_json(meta.factory_coefficients,
-                                               origin="log metadata factory_coefficients")
-            doc, mean_from_doc, source = applied, False, "log metadata (factory applied)"
-        else:
-            doc, mean_from_doc, source = None, False, "configuration defaults"
+        doc, mean_from_doc, source = prior_document(factory, meta)
+        applied = doc if source.startswith("log metadata") else None
 
         def sens(s: SensorCoefficients | None, bias_default, k_default):
             if s is None:
@@ -64,12 +92,19 @@ class CalibrationPrior:
         tau_sigma = cfg.time_offset_sigma_s if cfg.estimate_time_offset else 1e-9
         mean = np.concatenate([g[0], a[0], g[1].ravel(), a[1].ravel(), [0.0]])
         sigma = np.concatenate([g[2], a[2], g[3].ravel(), a[3].ravel(), [tau_sigma]])
+        held, drift_held = groups.held_elements(cfg.estimate_groups)
+        sigma[held] *= groups.HELD_FRACTION
         sigma = np.maximum(sigma, 1e-12)   # an 'exact' prior still needs a finite sigma
 
         def gm(s: SensorCoefficients | None, sig_default):
             if s is not None and s.gauss_markov is not None:
                 return np.maximum(s.gauss_markov.sigma, 1e-12), s.gauss_markov.A
-            return np.full(3, sig_default), np.full(3, 1.0 / cfg.default_gm_tau_s)
+            # no drift model: the default's (a consumer unit's), but no larger than the
+            # document's own bias sigma (a unit known to 0.4 deg/h does not drift 10 deg/h)
+            sig = np.full(3, sig_default)
+            if s is not None and s.bias_sigma is not None:
+                sig = np.minimum(sig, np.asarray(s.bias_sigma, float))
+            return sig, np.full(3, 1.0 / cfg.default_gm_tau_s)
 
         gs, ga = gm(doc.gyro if doc else None, cfg.default_gyro_gm_sigma_rad_s)
         as_, aa = gm(doc.accel if doc else None, cfg.default_accel_gm_sigma_m_s2)
@@ -81,8 +116,9 @@ class CalibrationPrior:
 
         gn = noise(doc.gyro if doc else None, cfg.default_gyro_noise_rad_sqrt_s)
         an = noise(doc.accel if doc else None, cfg.default_accel_noise_m_s_sqrt_s)
-        return cls(mean, sigma, np.concatenate([as_, gs]), aa, ga, max(gn, 1e-8),
-                   max(an, 1e-6), 1e-3, source, applied)
+        gm_sigma = np.concatenate([as_, gs]) * (1e-3 if drift_held else 1.0)
+        return cls(mean, sigma, gm_sigma, aa, ga, max(gn, 1e-8),
+                   max(an, 1e-6), 1e-3, source, applied, [fx.C_NAMES[i] for i in held])
 
     def names(self) -> list[str]:
         return list(fx.C_NAMES)

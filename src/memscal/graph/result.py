@@ -15,6 +15,7 @@ import numpy as np
 from memscal import diagnose
 from memscal.coefficients import CoefficientSet, GaussMarkov, SensorCoefficients
 from memscal.graph import factors as fx
+from memscal.graph import groups
 from memscal.identification import identify_gauss_markov
 from memscal.nav import transform
 from memscal.quality import assess, clock_warnings
@@ -77,6 +78,8 @@ class CalibrationResult:
                 "posterior_over_prior_sigma": dict(zip(fx.CAL_NAMES, ratio.tolist(),
                                                        strict=True)),
                 "poorly_determined": weak,
+                "correlated_pairs": groups.correlated_pairs(cov[:fx.CAL_DIM, :fx.CAL_DIM]),
+                "correlation_limit": groups.CORRELATION_LIMIT,
                 "explanation": "ratio ~1: the drive did not determine the coefficient (the "
                                "result is the prior); << 1: well determined",
             },
@@ -108,6 +111,21 @@ class CalibrationResult:
                 "note": "estimated only when the log has reference IMU increments"},
             "standstill": _standstill_report(smoother, graph, est),
             "timing": _timing_report(smoother, m),
+            "estimated": {"groups": list(cfg.estimate_groups) if cfg.estimate_groups
+                          else list(groups.GROUPS),
+                          "held_at_prior": list(prior.held),
+                          "auto_held": getattr(smoother, "auto_held", []),
+                          "sigma_before_holding": None if getattr(
+                              smoother, "sigma_before_holding", None) is None else dict(zip(
+                                  fx.CAL_NAMES, smoother.sigma_before_holding.tolist(),
+                                  strict=True)),
+                          "note": "held elements keep their prior mean (their sigma is the "
+                                  "held prior's, not an estimate); the other sigmas are "
+                                  "conditional on those values: an error in a held element "
+                                  "goes into the coefficients correlated with it (auto-hold: "
+                                  "sigma_before_holding includes it)"},
+            "reference_model": getattr(smoother, "reference_model", None),
+            "coarse": _json_coarse(getattr(smoother, "coarse", None)),
             "time_offset": _time_offset_report(smoother, c, sig),
             "covariance": cov[:fx.CAL_DIM, :fx.CAL_DIM].tolist(),
             "covariance_order": list(fx.CAL_NAMES),
@@ -222,12 +240,32 @@ def _causes(report: dict) -> list[tuple[str, str]]:
         names = ", ".join(f"{p['name']} ({p['prior_sigmas']:+.0f} sigma)" for p in pc[:4])
         out.append(("warn", f"prior conflict: {names} far outside the prior (a wrong "
                     "factory file, or a unit worse than its data sheet)"))
+    rm = report.get("reference_model")
+    if rm and rm["adapted"]:
+        used = rm["used"]
+        words = "; ".join(f"{f} x{u['gm_sigma_scale']:.2g} Gauss-Markov (tau {u['tau_s']:.0f} s)"
+                          f" + x{u['white_sigma_scale']:.2g} white" for f, u in used.items()
+                          if f in (rm["rounds"][-1]["fits"] if rm["rounds"] else {}))
+        out.append(("info", f"reference error model adapted to the residuals ({rm['why']}): "
+                    f"{words} of the reported sigmas (report.reference_model)"))
     to = report["time_offset"]
     if to["estimated"] and abs(to["estimated_s"]) > max(1e-3, 5 * to["sigma_s"]):
         out.append(("info", f"time offset: the MEMS stamps are {to['estimated_s'] * 1e3:+.2f} "
                     "ms off the reference beyond the declared offset (estimated and applied; "
                     "declare it in the log)"))
     return out
+
+
+def _json_coarse(coarse: dict | None) -> dict | None:
+    """The coarse stage's biases (memscal.graph.coarse) as JSON, or None where it did not
+    run."""
+    if coarse is None:
+        return None
+    return {"gyro_bias_rad_s": np.asarray(coarse["gyro_bias_rad_s"]).tolist(),
+            "accel_bias_m_s2": np.asarray(coarse["accel_bias_m_s2"]).tolist(),
+            "span_s": coarse["span_s"],
+            "meaning": "the first linearization point (from the longest standstill), not a "
+                       "prior"}
 
 
 def _time_offset_report(smoother, c: np.ndarray, sig: np.ndarray) -> dict:
@@ -240,14 +278,6 @@ def _time_offset_report(smoother, c: np.ndarray, sig: np.ndarray) -> dict:
             "prior_sigma_s": float(smoother.prior.sigma[fx.SL_TAU][0]),
             "meaning": "t_mems + total = t_reference for the same motion (the metadata's "
                        "mems_time_offset_s convention)"}
-    rm = report.get("reference_model")
-    if rm and rm["adapted"]:
-        used = rm["used"]
-        words = "; ".join(f"{f} x{u['gm_sigma_scale']:.2g} Gauss-Markov (tau {u['tau_s']:.0f} s)"
-                          f" + x{u['white_sigma_scale']:.2g} white" for f, u in used.items()
-                          if f in (rm["rounds"][-1]["fits"] if rm["rounds"] else {}))
-        out.append(("info", f"reference error model adapted to the residuals ({rm['why']}): "
-                    f"{words} of the reported sigmas (report.reference_model)"))
 
 
 def _timing_report(smoother, m: dict) -> dict:

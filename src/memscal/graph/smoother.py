@@ -28,7 +28,7 @@ import numpy as np
 from memscal.coefficients import CoefficientSet
 from memscal.errors import MemscalError
 from memscal.graph import factors as fx
-from memscal.graph import problem, reference_fit
+from memscal.graph import groups, problem, reference_fit
 from memscal.graph._kernels import interval_subdeltas
 from memscal.graph.config import SmootherConfig
 from memscal.graph.prior import CalibrationPrior
@@ -196,6 +196,18 @@ class Smoother:
         self._chunks_done = 0
         self._run_of: dict[int, int] = {}   # keyframe at rest -> first keyframe of its stretch
         self._standstill_factors: dict[int, list[int]] = {}  # stretch -> indices in the graph
+
+    def start_from_coarse(self, coarse: dict | None) -> None:
+        """Linearize the first chunks at the coarse-stage biases (memscal.graph.coarse)
+        instead of the prior mean; the prior itself is unchanged. Reported in
+        ``report["coarse"]``."""
+        self.coarse = coarse
+        if coarse is None:
+            return
+        c = self.prior.mean.copy()
+        c[fx.SL_BG] = coarse["gyro_bias_rad_s"]
+        c[fx.SL_BA] = coarse["accel_bias_m_s2"]
+        self.lin = _Lin.from_c(c, np.zeros((0, 6)))
 
     # ----------------------------------------------------------------------------- data
     def reserve(self, mems: int = 0, reference: int = 0, reference_imu: int = 0) -> None:
@@ -930,6 +942,18 @@ class Smoother:
             if moved < reference_fit.ADAPT_TOLERANCE:
                 break
             self.cfg = new_cfg
+        self.auto_held: list[dict] = []
+        self.sigma_before_holding = None
+        if self.cfg.auto_hold:
+            full = cov_of(fx.C_KEY)[:fx.CAL_DIM, :fx.CAL_DIM]
+            pairs = groups.correlated_pairs(full)
+            for idx in sorted({p["matrix_index"] for p in pairs}):
+                self.prior.hold(idx)
+            if pairs:
+                self.auto_held = pairs
+                self.sigma_before_holding = np.sqrt(np.diag(full))
+                est, cov_of, graph, kinds, m, lin, c_lin = self._relinearize(
+                    est, lin, c_lin, sigma, history, rounds + 1)
         self.reference_model = {"assumed": assumed,
                                 "used": reference_fit.model_of(self.cfg),
                                 "adapted": adapt, "why": why,

@@ -15,6 +15,8 @@ from collections.abc import Iterable
 import numpy as np
 
 from memscal.coefficients import CoefficientSet
+from memscal.graph import factors as fx
+from memscal.graph.coarse import coarse_biases, needs_coarse
 from memscal.graph.config import SmootherConfig
 from memscal.graph.smoother import Smoother
 from memscal.io.records import CalibrationLog, LogMetadata
@@ -26,13 +28,17 @@ STEP_EVERY_BATCHES = 20
 
 def _run(meta: LogMetadata, batches: Iterable[tuple[str, object]], cfg: SmootherConfig,
          factory: CoefficientSet | None, progress, expected_end_s: float | None,
-         counts: dict[str, int] | None = None, noise: dict | None = None):
+         counts: dict[str, int] | None = None, noise: dict | None = None, head=None):
     """Feed ("mems" | "reference" | "reference_imu", record) batches to a Smoother;
     ("step", None) adds the complete chunks to iSAM2. ``noise``: identified from the log
-    (memscal.noise.auto), filling what the prior lacks."""
+    (memscal.noise.auto), filling what the prior lacks; ``head()``: the log's first MEMS
+    samples and reference solution (the coarse stage of a broad prior, memscal.graph.
+    coarse)."""
     factory, meta, noise_report = fill_missing_noise(factory, meta, noise)
     cal = Smoother(meta, cfg, factory, progress, expected_end_s=expected_end_s)
     cal.noise_report = noise_report
+    if head is not None and needs_coarse(cal.prior.sigma[fx.SL_BG]):
+        cal.start_from_coarse(coarse_biases(*head(), meta))
     if counts:
         cal.reserve(counts.get("mems", 0), counts.get("reference", 0),
                     counts.get("reference_imu", 0))
@@ -75,7 +81,8 @@ def calibrate(log: CalibrationLog, config: SmootherConfig | None = None,
     noise = None
     if cfg.identify_noise and needs_noise(factory, log.metadata):
         noise = identify_noise(log.mems, log.reference, log.metadata.mems_rate_hz)
-    return _run(log.metadata, batches(), cfg, factory, progress, end, noise=noise)
+    return _run(log.metadata, batches(), cfg, factory, progress, end, noise=noise,
+                head=lambda: (log.mems, log.reference))
 
 
 def calibrate_file(path: str | os.PathLike, config: SmootherConfig | None = None,
@@ -102,9 +109,15 @@ def calibrate_file(path: str | os.PathLike, config: SmootherConfig | None = None
     mems_ch = chans.get(S.TOPIC_MEMS)
     end = mems_ch.last_time_s if mems_ch is not None else None
     identified = None
+    got: list = []
+
+    def head():
+        if not got:
+            got.append(_head(reader, mems_ch.first_time_s + MAX_SCAN_S))
+        return got[0]
+
     if cfg.identify_noise and needs_noise(factory, meta) and mems_ch is not None:
-        identified = identify_noise(*_head(reader, mems_ch.first_time_s + MAX_SCAN_S),
-                                    meta.mems_rate_hz, str(path))
+        identified = identify_noise(*head(), meta.mems_rate_hz, str(path))
 
     def batches():
         n = 0
@@ -114,7 +127,8 @@ def calibrate_file(path: str | os.PathLike, config: SmootherConfig | None = None
             if n % STEP_EVERY_BATCHES == 0 and topic == S.TOPIC_MEMS:
                 yield "step", None
 
-    return _run(meta, batches(), cfg, factory, progress, end, counts, identified)
+    return _run(meta, batches(), cfg, factory, progress, end, counts, identified,
+                head if mems_ch is not None else None)
 
 
 def _head(reader, end_s: float):

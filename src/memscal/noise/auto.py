@@ -24,17 +24,17 @@ import numpy as np
 from memscal.coefficients import CoefficientSet
 from memscal.io.records import ImuSamples, LogMetadata, ReferenceNav
 
+#: source_kind of a prior document made here (a data-sheet profile or zero coefficients
+#: with the identified noise), which memscal.graph.prior.prior_document labels as such.
+IDENTIFIED_KIND = "identified-noise"
 #: Data searched for a static span, s from the start (a file is read this far ahead).
 MAX_SCAN_S = 1800.0
 
 
 def _prior_doc(factory: CoefficientSet | None, meta: LogMetadata) -> CoefficientSet | None:
-    if factory is not None:
-        return factory
-    if meta.factory_coefficients is not None:
-        return CoefficientSet.from_json(meta.factory_coefficients,
-                                        "log metadata factory_coefficients")
-    return None
+    from memscal.graph.prior import prior_document
+
+    return prior_document(factory, meta)[0]
 
 
 def needs_noise(factory: CoefficientSet | None, meta: LogMetadata) -> bool:
@@ -95,7 +95,10 @@ def fill_missing_noise(factory: CoefficientSet | None, meta: LogMetadata,
     if noise is None or not needs_noise(factory, meta):
         return factory, meta, report
     out = copy.deepcopy(doc) if doc is not None else CoefficientSet.zero(
-        source_kind="user", source_detail="noise identified from the log")
+        source_kind="user", source_detail="unknown unit: the configuration's broad defaults "
+                                          "(memscal.imu_models.UNKNOWN)")
+    if factory is None and meta.factory_coefficients is None:
+        out.source_kind = IDENTIFIED_KIND      # a prior of our own, not the user's file
     filled = []
     for name in ("gyro", "accel"):
         sc = getattr(out, name)

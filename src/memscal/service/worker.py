@@ -37,13 +37,24 @@ RECYCLE_RSS_BYTES = 800 << 20
 SMOOTHER_OPTIONS = {"keyframe_dt_s": float, "chunk_keyframes": int, "use_increments": bool,
                     "use_attitude": bool, "use_velocity": bool, "use_position": bool,
                     "use_standstill": bool, "final_solver": str,
-                    "estimate_time_offset": bool, "regularize_stamps": bool}
+                    "estimate_time_offset": bool, "regularize_stamps": bool,
+                    "estimate_groups": str, "auto_hold": bool, "adapt_reference_errors": str}
+#: adapt_reference_errors option values onto SmootherConfig's
+ADAPT_VALUES = {"auto": "auto", "always": True, "never": False}
 
 
 def smoother_config(options: dict):
+    """SmootherConfig of validated job options (estimate_groups: 'bias,misalignment';
+    adapt_reference_errors: auto | always | never)."""
     from memscal.graph.config import SmootherConfig
+    from memscal.graph.groups import parse_groups
 
-    return SmootherConfig(**{k: options[k] for k in SMOOTHER_OPTIONS if k in options})
+    kw = {k: options[k] for k in SMOOTHER_OPTIONS if k in options}
+    if "estimate_groups" in kw:
+        kw["estimate_groups"] = parse_groups(kw["estimate_groups"])
+    if "adapt_reference_errors" in kw:
+        kw["adapt_reference_errors"] = ADAPT_VALUES[kw["adapt_reference_errors"]]
+    return SmootherConfig(**kw)
 
 
 def _emit(obj: dict) -> None:

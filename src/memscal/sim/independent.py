@@ -166,6 +166,9 @@ class IndependentConfig:
     seed: int = 1
     driving_s: float = 3600.0
     stationary_s: float = 740.0
+    #: "car": a car drive (sim.trajectory.make_drive); "agile": handheld or drone-like motion
+    #: exciting every axis, with stops (sim.trajectory.make_agile)
+    trajectory: str = "car"
     lat0_deg: float = 59.94
     lon0_deg: float = 30.31
     height0_m: float = 50.0
@@ -193,6 +196,9 @@ class IndependentConfig:
     #: the log's factory coefficients carry the unit's noise and drift model (False: a log
     #: that says nothing about its noise)
     factory_noise: bool = True
+    #: the log carries the profile's factory coefficients (False: raw data of a unit nobody
+    #: describes; the calibration then starts from the broad prior of memscal.imu_models)
+    factory_coefficients: bool = True
 
     def describe(self) -> dict:
         d = asdict(self)
@@ -290,7 +296,10 @@ def simulate_independent(cfg: IndependentConfig,
     report = progress or (lambda phase, frac: None)
     timings: dict[str, float] = {}
     t_start = _time.perf_counter()
-    drive = trajectory.make_drive(rng_drive, cfg.driving_s, cfg.stationary_s)
+    makers = {"car": trajectory.make_drive, "agile": trajectory.make_agile}
+    if cfg.trajectory not in makers:
+        raise ValueError(f"unknown trajectory {cfg.trajectory!r}; known: car, agile")
+    drive = makers[cfg.trajectory](rng_drive, cfg.driving_s, cfg.stationary_s)
     kin, end = drive.kinematics, drive.duration_s
     c_true = transform.euler_to_dcm(*np.deg2rad(cfg.mounting_rpy_deg))   # MEMS -> ref body
     mount_dec = cfg.mounting_rpy_deg if cfg.declared_mounting_rpy_deg is None \
@@ -387,7 +396,7 @@ def simulate_independent(cfg: IndependentConfig,
     timings["reference"] = _time.perf_counter() - t0
 
     factory = None
-    if cfg.profile != "gkv10":
+    if cfg.profile != "gkv10" and cfg.factory_coefficients:
         fp = profiles.factory_prior(prof, cfg.unit_serial)
         if not cfg.factory_noise:
             for sc in (fp.gyro, fp.accel):

@@ -12,11 +12,10 @@ Profiles and where their numbers come from:
   bias is stable to 0.4 deg/h is a high-end MEMS gyro: angle random walk 0.01 deg/sqrt(h)
   and in-run Gauss-Markov drift of 0.02 deg/h (tau 600 s); accelerometer 0.02 mg in-run,
   0.03 m/s/sqrt(h).
-- ``adis16488``: Analog Devices ADIS16488A typical values (datasheet table 1: gyro in-run bias
-  stability 5.1 deg/h, angle random walk 0.26 deg/sqrt(h), initial bias error 0.2 deg/s,
-  axis-to-axis misalignment 0.05 deg; accelerometer in-run bias stability 0.1 mg, velocity
-  random walk 0.029 m/s/sqrt(h), initial bias error 16 mg, misalignment 0.035 deg), read as
-  1-sigma; the in-run stability B is modelled as Gauss-Markov with sigma = B and tau = 300 s.
+- the data-sheet profiles of memscal.imu_models (``adis16448``, ``adis16465``, ``adis16488``,
+  ``bmi088``, ``icm42688``, ``stim300``, ``xsens-mti``, ``consumer``): the same numbers the
+  calibration prior takes for a log that names the part (data-sheet values read as 1-sigma;
+  the in-run stability B as Gauss-Markov with sigma = B).
 - ``ideal``: no errors at all.
 The reference INS/GNSS (``REFERENCE``) is navigation grade, like the paper's BINS-500NS
 (dS <= 11 m per hour in inertial-satellite mode).
@@ -32,39 +31,17 @@ from dataclasses import dataclass
 import numpy as np
 
 from memscal.coefficients import CoefficientSet, GaussMarkov, SensorCoefficients
-
-#: 1 deg/h in rad/s.
-DEG_H = np.pi / 180.0 / 3600.0
-#: 1 deg/sqrt(h) in rad/sqrt(s).
-DEG_SQRT_H = np.pi / 180.0 / 60.0
-#: 1 mg in m/s^2 (standard gravity).
-MG = 9.80665e-3
-#: 1 m/s/sqrt(h) in m/s/sqrt(s).
-M_S_SQRT_H = 1.0 / 60.0
-#: 1 arcsecond in rad.
-ARCSEC = np.pi / 180.0 / 3600.0
-
-
-@dataclass(frozen=True)
-class SensorProfile:
-    """One triad, SI: bias sigma (rad/s or m/s^2), scale-factor and misalignment sigma (1),
-    Gauss-Markov sigma (sensor unit) and correlation time (s), white-noise density."""
-
-    bias_sigma: float
-    scale_sigma: float
-    misalignment_sigma: float
-    gm_sigma: float
-    gm_tau_s: float
-    noise_density: float
-
-
-@dataclass(frozen=True)
-class UnitProfile:
-    name: str
-    imu_model: str
-    gyro: SensorProfile
-    accel: SensorProfile
-    description: str
+from memscal.imu_models import (  # noqa: F401  (re-exported: the simulator's vocabulary)
+    ARCSEC,
+    DEG_H,
+    DEG_SQRT_H,
+    M_S_SQRT_H,
+    MG,
+    MODELS,
+    SensorProfile,
+    UnitProfile,
+    factory_prior,
+)
 
 
 @dataclass(frozen=True)
@@ -100,18 +77,13 @@ PROFILES: dict[str, UnitProfile] = {
         accel=SensorProfile(0.5 * MG, 3e-4, 40 * ARCSEC, 0.02 * MG, 600.0,
                             0.03 * M_S_SQRT_H),
         description="GKV-10 after bench calibration: ~0.4 deg/h residual drift (seed paper)"),
-    "adis16488": UnitProfile(
-        "adis16488", "ADIS16488A (simulated from datasheet typicals)",
-        gyro=SensorProfile(0.2 * np.pi / 180.0, 5e-3, np.deg2rad(0.05), 5.1 * DEG_H, 300.0,
-                           0.26 * DEG_SQRT_H),
-        accel=SensorProfile(16.0 * MG, 5e-3, np.deg2rad(0.035), 0.1 * MG, 300.0,
-                            0.029 * M_S_SQRT_H),
-        description="ADIS16488A datasheet typical values read as 1-sigma"),
     "ideal": UnitProfile(
         "ideal", "ideal IMU",
         gyro=SensorProfile(0.0, 0.0, 0.0, 0.0, 300.0, 0.0),
         accel=SensorProfile(0.0, 0.0, 0.0, 0.0, 300.0, 0.0),
         description="no errors: checks that simulation and mechanization agree"),
+    # the data-sheet profiles of memscal.imu_models (the estimators' priors for named parts)
+    **MODELS,
 }
 
 
@@ -133,22 +105,3 @@ def draw_truth(profile: UnitProfile, rng: np.random.Generator,
                           accel=_draw_triad(profile.accel, rng), unit_serial=unit_serial,
                           imu_model=profile.imu_model, source_kind="truth",
                           source_detail=f"memscal simulator, profile {profile.name}")
-
-
-def factory_prior(profile: UnitProfile, unit_serial: str = "SIM-0001") -> CoefficientSet:
-    """What the unit's factory data sheet says: zero coefficients (the data are already
-    corrected by them) with the profile's 1-sigma as uncertainty, and its drift/noise model.
-    This is the prior of the dynamic calibration."""
-
-    def triad(p: SensorProfile) -> SensorCoefficients:
-        ms = np.full((3, 3), p.misalignment_sigma)
-        ms[np.diag_indices(3)] = p.scale_sigma
-        return SensorCoefficients(
-            bias_sigma=np.full(3, p.bias_sigma), matrix_sigma=ms,
-            gauss_markov=GaussMarkov.from_sigma_tau(p.gm_sigma, p.gm_tau_s)
-            if p.gm_sigma > 0 else None,
-            noise_density=np.full(3, p.noise_density) if p.noise_density > 0 else None)
-
-    return CoefficientSet(gyro=triad(profile.gyro), accel=triad(profile.accel),
-                          unit_serial=unit_serial, imu_model=profile.imu_model,
-                          source_kind="factory", source_detail=f"profile {profile.name}")
