@@ -106,6 +106,9 @@ class SmootherConfig:
     reference_vel_white_scale: float = 0.0
     adapt_reference_errors: bool | str = "auto"
     adapt_rounds: int = 4
+    # the MEMS drift's Gauss-Markov sigma and tau are fitted the same way where the prior's
+    # drift model came from the defaults (no drift model in the factory document)
+    adapt_drift: bool = True
     # white parts of the reference errors (rounding, interpolation, time tagging)
     reference_att_floor_rad: float = 1e-6
     reference_pos_floor_m: float = REF.POS_FLOOR_M

@@ -62,6 +62,7 @@ class CalibrationPrior:
     source: str
     applied: CoefficientSet | None
     held: list[str]               # elements of C held at the prior (memscal.graph.groups)
+    gm_from_defaults: tuple[bool, bool]   # (accel, gyro) drift model from the defaults
 
     def hold(self, index: int) -> None:
         """Hold element ``index`` of C at its prior mean from now on."""
@@ -98,16 +99,16 @@ class CalibrationPrior:
 
         def gm(s: SensorCoefficients | None, sig_default):
             if s is not None and s.gauss_markov is not None:
-                return np.maximum(s.gauss_markov.sigma, 1e-12), s.gauss_markov.A
+                return np.maximum(s.gauss_markov.sigma, 1e-12), s.gauss_markov.A, False
             # no drift model: the default's (a consumer unit's), but no larger than the
             # document's own bias sigma (a unit known to 0.4 deg/h does not drift 10 deg/h)
             sig = np.full(3, sig_default)
             if s is not None and s.bias_sigma is not None:
                 sig = np.minimum(sig, np.asarray(s.bias_sigma, float))
-            return sig, np.full(3, 1.0 / cfg.default_gm_tau_s)
+            return sig, np.full(3, 1.0 / cfg.default_gm_tau_s), True
 
-        gs, ga = gm(doc.gyro if doc else None, cfg.default_gyro_gm_sigma_rad_s)
-        as_, aa = gm(doc.accel if doc else None, cfg.default_accel_gm_sigma_m_s2)
+        gs, ga, g_def = gm(doc.gyro if doc else None, cfg.default_gyro_gm_sigma_rad_s)
+        as_, aa, a_def = gm(doc.accel if doc else None, cfg.default_accel_gm_sigma_m_s2)
 
         def noise(s: SensorCoefficients | None, default):
             if s is not None and s.noise_density is not None:
@@ -118,7 +119,8 @@ class CalibrationPrior:
         an = noise(doc.accel if doc else None, cfg.default_accel_noise_m_s_sqrt_s)
         gm_sigma = np.concatenate([as_, gs]) * (1e-3 if drift_held else 1.0)
         return cls(mean, sigma, gm_sigma, aa, ga, max(gn, 1e-8),
-                   max(an, 1e-6), 1e-3, source, applied, [fx.C_NAMES[i] for i in held])
+                   max(an, 1e-6), 1e-3, source, applied, [fx.C_NAMES[i] for i in held],
+                   (a_def, g_def))
 
     def names(self) -> list[str]:
         return list(fx.C_NAMES)

@@ -241,24 +241,27 @@ def _normalized(refk, ks: np.ndarray, errs_e: dict[str, np.ndarray]) -> dict[str
     return out
 
 
+def draw_posterior(graph: gtsam.NonlinearFactorGraph, est: gtsam.Values, cov_of,
+                   rng: np.random.Generator) -> tuple[list[gtsam.VectorValues], str]:
+    """POSTERIOR_SAMPLES posterior draws (posterior_samples), or none where the linear
+    system cannot be solved; with a line saying which."""
+    try:
+        draws = posterior_samples(graph, est, cov_of, POSTERIOR_SAMPLES, rng)
+        return draws, f"residuals plus {POSTERIOR_SAMPLES} posterior draws"
+    except RuntimeError as exc:          # an indeterminate linear system
+        return [], f"residuals only (posterior draws failed: {str(exc).splitlines()[0]})"
+
+
 def fit_all(est: gtsam.Values, m: dict, used: dict[str, bool], cfg,
-            graph: gtsam.NonlinearFactorGraph, cov_of, rng: np.random.Generator
-            ) -> tuple[dict[str, FamilyFit], str]:
+            draws: list[gtsam.VectorValues]) -> dict[str, FamilyFit]:
     """The fits of the families the graph uses (``used``: family -> in the graph), by one
     EM step for the variance components: the errors' second moments given the data are the
-    residuals' plus the posterior covariance of the states (from POSTERIOR_SAMPLES draws),
-    E[e_k e_k+l] = r_k r_k+l + Cov(x_k, x_k+l | data). Returns (fits, how the posterior
-    part was found)."""
+    residuals' plus the posterior covariance of the states (from the posterior draws),
+    E[e_k e_k+l] = r_k r_k+l + Cov(x_k, x_k+l | data)."""
     dt_s = cfg.keyframe_dt_s
     errs = reference_errors(est, m)
     runs = _runs(m["on_ref"], m["times"], dt_s)
-    try:
-        draws = [_sample_errors(d, est, m)
-                 for d in posterior_samples(graph, est, cov_of, POSTERIOR_SAMPLES, rng)]
-        how = f"residuals plus {POSTERIOR_SAMPLES} posterior draws"
-    except RuntimeError as exc:          # an indeterminate linear system
-        draws = []
-        how = f"residuals only (posterior draws failed: {str(exc).splitlines()[0]})"
+    draws = [_sample_errors(d, est, m) for d in draws]
     out = {}
     for f in FAMILIES:
         if not used.get(f):
@@ -266,7 +269,37 @@ def fit_all(est: gtsam.Values, m: dict, used: dict[str, bool], cfg,
         fit = fit_family(f, errs[f], runs, dt_s, [d[f] for d in draws])
         if fit is not None:
             out[f] = fit
-    return out, how
+    return out
+
+
+def fit_drift(drift: np.ndarray, draws: list[gtsam.VectorValues], u: np.ndarray, lin,
+              gm_sigma: np.ndarray, dt_s: float) -> dict[str, FamilyFit]:
+    """The MEMS drift's Gauss-Markov sigma and tau per triad ("accel", "gyro") from the
+    smoothed per-interval drift (K, 6) [accel, gyro] and the posterior draws of B(k) and C
+    (the same EM step: the drift's second moments are the smoothed series' plus its
+    posterior covariance). The draws' drift, to first order in the corrections (memscal.
+    graph.smoother._drift_series): dd = (I + K^) dB - db - dK u - dtau (I + K^) du; u (K, 12)
+    the interval means [specific force, rate, their rates of change]. Normalized by the
+    current model's sigma gm_sigma (6,)."""
+    n = drift.shape[0]
+    runs = [(0, n)]
+    t_a, t_g = np.eye(3) + lin.ka, np.eye(3) + lin.kg
+    samples = []
+    for d in draws:
+        dc = d.at(fx.C_KEY)
+        db = np.array([d.at(fx.B(k)) for k in range(n)])       # (K, 6) [accel, gyro]
+        dka, dkg = dc[fx.SL_KA].reshape(3, 3), dc[fx.SL_KG].reshape(3, 3)
+        tau = float(dc[fx.SL_TAU][0])
+        acc = db[:, :3] @ t_a.T - dc[fx.SL_BA] - u[:, 0:3] @ dka.T - tau * u[:, 6:9] @ t_a.T
+        gyr = db[:, 3:] @ t_g.T - dc[fx.SL_BG] - u[:, 3:6] @ dkg.T - tau * u[:, 9:12] @ t_g.T
+        samples.append(np.hstack([acc, gyr]) / gm_sigma)
+    norm = drift / gm_sigma
+    out = {}
+    for name, sl in (("accel", slice(0, 3)), ("gyro", slice(3, 6))):
+        fit = fit_family(name, norm[:, sl], runs, dt_s, [x[:, sl] for x in samples])
+        if fit is not None:
+            out[name] = fit
+    return out
 
 
 def _floor(cfg, family: str) -> float:
@@ -288,11 +321,11 @@ def to_config(cfg, fits: dict[str, FamilyFit]):
     kw = {"reference_error_model": "augmented"}
     for f, fit in fits.items():
         p = _FIELDS[f]
-        kw[f"{p}_sigma_scale"] = _step(getattr(cfg, f"{p}_sigma_scale"),
+        kw[f"{p}_sigma_scale"] = step(getattr(cfg, f"{p}_sigma_scale"),
                                        float(np.sqrt(fit.gm_var)))
-        kw[f"{p}_white_scale"] = _step(getattr(cfg, f"{p}_white_scale"),
+        kw[f"{p}_white_scale"] = step(getattr(cfg, f"{p}_white_scale"),
                                        float(np.sqrt(fit.white_var)))
-        kw[f"{p}_tau_s"] = _step(getattr(cfg, f"{p}_tau_s"), fit.tau_s)
+        kw[f"{p}_tau_s"] = step(getattr(cfg, f"{p}_tau_s"), fit.tau_s)
     return replace(cfg, **kw)
 
 
@@ -300,7 +333,8 @@ def to_config(cfg, fits: dict[str, FamilyFit]):
 MAX_STEP = 2.0
 
 
-def _step(old: float, new: float) -> float:
+def step(old: float, new: float) -> float:
+    """new, but at most MAX_STEP times or 1/MAX_STEP of old."""
     if old <= 0.0 or new <= 0.0:
         return new
     return float(np.clip(new, old / MAX_STEP, old * MAX_STEP))

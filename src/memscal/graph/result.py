@@ -125,6 +125,7 @@ class CalibrationResult:
                                   "goes into the coefficients correlated with it (auto-hold: "
                                   "sigma_before_holding includes it)"},
             "reference_model": getattr(smoother, "reference_model", None),
+            "drift_model": getattr(smoother, "drift_model", None),
             "coarse": _json_coarse(getattr(smoother, "coarse", None)),
             "time_offset": _time_offset_report(smoother, c, sig),
             "covariance": cov[:fx.CAL_DIM, :fx.CAL_DIM].tolist(),

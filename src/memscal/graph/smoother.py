@@ -855,6 +855,42 @@ class Smoother:
         return problem.AttitudeErrors(kf.time_s.copy(),
                                       np.einsum("kji,kj->ki", refk.c_en, eps))
 
+    def _drift_model(self) -> dict:
+        """The MEMS drift model in use: Gauss-Markov sigma (accel m/s^2, gyro rad/s) and tau
+        per axis."""
+        pr = self.prior
+        return {"accel_sigma_m_s2": pr.gm_sigma[:3].tolist(),
+                "gyro_sigma_rad_s": pr.gm_sigma[3:].tolist(),
+                "accel_tau_s": (1.0 / pr.gm_a_accel).tolist(),
+                "gyro_tau_s": (1.0 / pr.gm_a_gyro).tolist(),
+                "from_defaults": list(self.prior.gm_from_defaults)}
+
+    def _adapt_drift(self, lin: _Lin, draws, rnd: int, how: str) -> float:
+        """One EM round for the drift model of the triads whose prior drift came from the
+        defaults (memscal.graph.reference_fit.fit_drift); returns the largest relative
+        change of a sigma or tau."""
+        pr = self.prior
+        fits = reference_fit.fit_drift(lin.drift, draws, self._u, lin, pr.gm_sigma,
+                                       self.cfg.keyframe_dt_s)
+        moved = 0.0
+        for name, sl, a_attr, from_default in (("accel", slice(0, 3), "gm_a_accel",
+                                                pr.gm_from_defaults[0]),
+                                               ("gyro", slice(3, 6), "gm_a_gyro",
+                                                pr.gm_from_defaults[1])):
+            fit = fits.get(name)
+            if fit is None or not from_default:
+                continue
+            old_s, old_tau = pr.gm_sigma[sl].copy(), 1.0 / getattr(pr, a_attr)
+            new_s = np.array([reference_fit.step(o, o * np.sqrt(fit.gm_var)) for o in old_s])
+            new_tau = np.array([reference_fit.step(t, fit.tau_s) for t in old_tau])
+            pr.gm_sigma[sl] = np.maximum(new_s, 1e-12)
+            setattr(pr, a_attr, 1.0 / new_tau)
+            moved = max(moved, float(np.max(np.abs(new_s - old_s) / np.maximum(new_s, old_s))),
+                        float(np.max(np.abs(new_tau - old_tau) / np.maximum(new_tau, old_tau))))
+        self.drift_rounds.append({"round": rnd + 1, "fits": reference_fit.describe(fits),
+                                  "model_change": moved, "moments_from": how})
+        return moved
+
     def _contradicted(self, graph, est, kinds) -> str | None:
         """Why the data contradict the assumed reference error model (a reference family's
         chi2/dim outside memscal.quality's limits), or None."""
@@ -919,9 +955,13 @@ class Smoother:
         assumed = reference_fit.model_of(self.cfg)
         self.reference_rounds: list[dict] = []
         adapt = bool(self._gauss_markov_reference() and self.cfg.adapt_reference_errors)
+        # the drift model is fitted too where the prior's came from the defaults
+        adapt_drift = bool(self.cfg.adapt_drift and any(self.prior.gm_from_defaults))
         rng = np.random.default_rng(20261217)    # posterior draws: the same log, the same fit
-        rounds = max(0, self.cfg.adapt_rounds) if adapt else 0
+        rounds = max(0, self.cfg.adapt_rounds) if adapt or adapt_drift else 0
         why = None
+        self.drift_rounds: list[dict] = []
+        drift_assumed = self._drift_model()
         for rnd in range(rounds + 1):
             est, cov_of, graph, kinds, m, lin, c_lin = self._relinearize(
                 est, lin, c_lin, sigma, history, rnd)
@@ -929,19 +969,25 @@ class Smoother:
                 why = self._contradicted(graph, est, kinds)
                 if self.cfg.adapt_reference_errors == "auto" and why is None:
                     adapt = False
-            if rnd == rounds or not adapt:
+            if rnd == rounds or not (adapt or adapt_drift):
                 break
-            used = {"att": self.cfg.attitude_used("rimu_w" in m),
-                    "pos": self.cfg.use_position, "vel": self.cfg.use_velocity}
-            fits, how = reference_fit.fit_all(est, m, used, self.cfg, graph, cov_of, rng)
-            new_cfg = reference_fit.to_config(self.cfg, fits)
-            moved = reference_fit.changed(reference_fit.model_of(self.cfg),
-                                          reference_fit.model_of(new_cfg))
-            self.reference_rounds.append({"round": rnd + 1, "fits": reference_fit.describe(fits),
-                                          "model_change": moved, "moments_from": how})
+            draws, how = reference_fit.draw_posterior(graph, est, cov_of, rng)
+            moved = 0.0
+            if adapt:
+                used = {"att": self.cfg.attitude_used("rimu_w" in m),
+                        "pos": self.cfg.use_position, "vel": self.cfg.use_velocity}
+                fits = reference_fit.fit_all(est, m, used, self.cfg, draws)
+                new_cfg = reference_fit.to_config(self.cfg, fits)
+                moved = reference_fit.changed(reference_fit.model_of(self.cfg),
+                                              reference_fit.model_of(new_cfg))
+                self.reference_rounds.append({"round": rnd + 1,
+                                              "fits": reference_fit.describe(fits),
+                                              "model_change": moved, "moments_from": how})
+                self.cfg = new_cfg
+            if adapt_drift:
+                moved = max(moved, self._adapt_drift(lin, draws, rnd, how))
             if moved < reference_fit.ADAPT_TOLERANCE:
                 break
-            self.cfg = new_cfg
         self.auto_held: list[dict] = []
         self.sigma_before_holding = None
         if self.cfg.auto_hold:
@@ -954,6 +1000,8 @@ class Smoother:
                 self.sigma_before_holding = np.sqrt(np.diag(full))
                 est, cov_of, graph, kinds, m, lin, c_lin = self._relinearize(
                     est, lin, c_lin, sigma, history, rounds + 1)
+        self.drift_model = {"adapted": adapt_drift, "assumed": drift_assumed,
+                            "used": self._drift_model(), "rounds": self.drift_rounds}
         self.reference_model = {"assumed": assumed,
                                 "used": reference_fit.model_of(self.cfg),
                                 "adapted": adapt, "why": why,
