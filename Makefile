@@ -30,7 +30,7 @@ test-fast: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
 
-## bench: log I/O, simulation, smoother speed and accuracy, filter, comparison, robustness on independent logs, factory bench, noise, pipeline, service, capture, import
+## bench: log I/O, simulation, smoother speed and accuracy, filter, comparison, robustness on independent logs, self-tuning, factory bench, noise, pipeline, service, capture, import
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_log_io.py
 	$(BIN)/python benchmarks/bench_simulate.py
@@ -39,6 +39,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_ekf.py
 	$(BIN)/python benchmarks/bench_compare.py
 	$(BIN)/python benchmarks/bench_robustness.py --out build/bench-robustness.jsonl
+	$(BIN)/python benchmarks/bench_self_tuning.py --out build/bench-self-tuning.jsonl
 	$(BIN)/python benchmarks/bench_bench.py --seeds 20 --pair-seeds 2
 	$(BIN)/python benchmarks/bench_noise.py --seeds 40
 	$(BIN)/python benchmarks/bench_service.py

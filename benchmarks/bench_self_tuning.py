@@ -13,7 +13,11 @@ then ``--driving`` s. Rows:
 
 - white: reference errors white, 0.005 deg, 0.01 m/s, 0.05 m (a post-processed truth);
 - gm_<k>x: the default Gauss-Markov reference errors with sigmas and correlation times k
-  times the assumed ones (the log reports the assumed sigmas).
+  times the assumed ones (the log reports the assumed sigmas);
+- consumer_agile[_no_rimu]: the consumer profile (gyro bias 0.5 deg/s, 1 % scale, 0.5 deg
+  misalignment, 0.25 deg/sqrt(h)) with no factory coefficients (the broad prior of an
+  unknown unit, zero mean) on the agile trajectory, 60 s still + 600 s, with and without
+  reference IMU; bounds without the gyro-floor test (another ARW), verdict pass required.
 
 Per row: the smallest within-3-sigma count over the seeds (of 24), the mean NEES with the
 99 % band of that mean, the gyro-bias RMS error against the information floor ARW/sqrt(T),
@@ -52,14 +56,25 @@ def _reference(row: str) -> ReferenceErrors:
                                         sigma_scale=k, reported_scale=1.0 / k)
 
 
-ROWS = ("white", "gm_0.2x", "gm_0.5x", "gm_2x", "gm_5x")
+ROWS = ("white", "gm_0.2x", "gm_0.5x", "gm_2x", "gm_5x", "consumer_agile",
+        "consumer_agile_no_rimu")
+
+
+def _config(row: str, seed: int, driving_s: float) -> IndependentConfig:
+    if row.startswith("consumer"):
+        # a unit nobody describes, from a zero prior, on a handheld/drone-like path
+        kw = {"reference_imu": None} if row.endswith("no_rimu") else {}
+        return IndependentConfig(seed=seed, profile="consumer", trajectory="agile",
+                                 driving_s=600.0, stationary_s=60.0,
+                                 factory_coefficients=False, **kw)
+    return IndependentConfig(seed=seed, driving_s=driving_s, stationary_s=120.0,
+                             reference_imu=None, reference_errors=_reference(row),
+                             gyro_noise_density=ARW_RAD_SQRT_S, factory_noise=False)
 
 
 def run_case(args: tuple) -> dict:
     row, seed, driving_s = args
-    cfg = IndependentConfig(seed=seed, driving_s=driving_s, stationary_s=120.0,
-                            reference_imu=None, reference_errors=_reference(row),
-                            gyro_noise_density=ARW_RAD_SQRT_S, factory_noise=False)
+    cfg = _config(row, seed, driving_s)
     sim = simulate_independent(cfg)
     t0 = time.perf_counter()
     try:
@@ -87,7 +102,7 @@ def summarize(lines: list[dict]) -> int:
     for ln in lines:
         groups.setdefault(ln["row"], []).append(ln)
     misses = 0
-    print(f"{'row':10s} {'seeds':>5s} {'min in 3s':>9s} {'all in 3s':>9s} {'mean NEES':>9s} "
+    print(f"{'row':24s} {'seeds':>5s} {'min in 3s':>9s} {'all in 3s':>9s} {'mean NEES':>9s} "
           f"{'99% band':>13s} {'bg RMS/floor':>12s} {'bg sig/floor':>12s}  verdicts  adapted  "
           "time")
     for row, ls in groups.items():
@@ -95,17 +110,19 @@ def summarize(lines: list[dict]) -> int:
         lo, hi = chi2_band(24, n, 0.99)
         mean_nees = float(np.mean([x["nees"] for x in ls]))
         frac = sum(x["within_3_sigma"] for x in ls) / (24.0 * n)
+        verdicts = ",".join(sorted({x["verdict"] for x in ls}))
         floors = [ARW_RAD_SQRT_S / math.sqrt(x["duration_s"]) for x in ls]
         rms = math.sqrt(np.mean([np.mean(np.square(x["gyro_bias_error_rad_s"])) / f**2
                                  for x, f in zip(ls, floors, strict=True)]))
         sig = float(np.mean([np.mean(x.get("gyro_bias_sigma_rad_s", [np.nan])) / f
                              for x, f in zip(ls, floors, strict=True)]))
-        ok = frac >= 0.95 and lo <= mean_nees <= hi and rms <= 1.3
+        consumer = row.startswith("consumer")
+        ok = (frac >= 0.95 and lo <= mean_nees <= hi and (consumer or rms <= 1.3)
+              and (not consumer or verdicts == "pass"))
         misses += not ok
-        verdicts = ",".join(sorted({x["verdict"] for x in ls}))
         adapted = sum(x.get("adapted", False) for x in ls)
         t = np.mean([x["run_time_s"] for x in ls])
-        print(f"{row:10s} {n:5d} {min(x['within_3_sigma'] for x in ls):9d} {100 * frac:8.1f}% "
+        print(f"{row:24s} {n:5d} {min(x['within_3_sigma'] for x in ls):9d} {100 * frac:8.1f}% "
               f"{mean_nees:9.1f} [{lo:5.1f},{hi:5.1f}] {rms:12.2f} {sig:12.2f}  "
               f"{verdicts:9s} {adapted}/{n}  {t:5.0f} s {'' if ok else '  MISSES ITS BOUND'}")
     print(f"rows missing their bound: {misses}")

@@ -106,9 +106,11 @@ class SmootherConfig:
     reference_vel_white_scale: float = 0.0
     adapt_reference_errors: bool | str = "auto"
     adapt_rounds: int = 4
-    # the MEMS drift's Gauss-Markov sigma and tau are fitted the same way where the prior's
-    # drift model came from the defaults (no drift model in the factory document)
-    adapt_drift: bool = True
+    # the MEMS drift's Gauss-Markov sigma and tau fitted the same way where the prior's drift
+    # model came from the defaults (no drift model in the factory document). Off by default:
+    # the fitted tau came out 20x short on 1-h drives (30-60 s for a 600 s drift), which
+    # made the biases over-confident (NEES 50-90 of 24); see docs/smoother.md
+    adapt_drift: bool = False
     # white parts of the reference errors (rounding, interpolation, time tagging)
     reference_att_floor_rad: float = 1e-6
     reference_pos_floor_m: float = REF.POS_FLOOR_M
