@@ -24,6 +24,15 @@ from memscal.graph import groups
 from memscal.io.records import LogMetadata
 
 
+#: A document with bias sigmas but no drift model gets a Gauss-Markov drift of at most this
+#: fraction of them. In the data sheets of memscal.imu_models the in-run stability is 1/20
+#: (GKV-10 after bench calibration: 0.02 of 0.4 deg/h) to 1/360 (BMI088: 10 deg/h of
+#: 1 deg/s) of the turn-on bias, accelerometers 1/25 to 1/200; 1/10 keeps a margin of 2 over
+#: the tightest. (The bias sigma itself as the cap made a 1-h gyro-bias sigma 3x the ARW
+#: floor and its error 1.5x; the fixed 0.2 deg/h before it, 1.85x and 0.8x.)
+DRIFT_PER_BIAS = 0.1
+
+
 def prior_document(factory: CoefficientSet | None, meta: LogMetadata
                    ) -> tuple[CoefficientSet | None, bool, str]:
     """(document, its coefficients are the prior mean, source) of the prior, in order: a
@@ -100,11 +109,11 @@ class CalibrationPrior:
         def gm(s: SensorCoefficients | None, sig_default):
             if s is not None and s.gauss_markov is not None:
                 return np.maximum(s.gauss_markov.sigma, 1e-12), s.gauss_markov.A, False
-            # no drift model: the default's (a consumer unit's), but no larger than the
-            # document's own bias sigma (a unit known to 0.4 deg/h does not drift 10 deg/h)
+            # no drift model: the default's (a consumer unit's), but no larger than
+            # DRIFT_PER_BIAS of the document's own bias sigma
             sig = np.full(3, sig_default)
             if s is not None and s.bias_sigma is not None:
-                sig = np.minimum(sig, np.asarray(s.bias_sigma, float))
+                sig = np.minimum(sig, DRIFT_PER_BIAS * np.asarray(s.bias_sigma, float))
             return sig, np.full(3, 1.0 / cfg.default_gm_tau_s), True
 
         gs, ga, g_def = gm(doc.gyro if doc else None, cfg.default_gyro_gm_sigma_rad_s)
