@@ -23,7 +23,6 @@ from memscal.graph import factors as fx
 from memscal.graph import groups
 from memscal.io.records import LogMetadata
 
-
 #: A document with bias sigmas but no drift model gets a Gauss-Markov drift of at most this
 #: fraction of them. In the data sheets of memscal.imu_models the in-run stability is 1/20
 #: (GKV-10 after bench calibration: 0.02 of 0.4 deg/h) to 1/360 (BMI088: 10 deg/h of
