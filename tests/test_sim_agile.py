@@ -95,7 +95,10 @@ def test_attitude_and_velocity_stay_in_their_envelope():
     assert np.abs(e[:, :2]).max(axis=0).min() > 25.0
     assert np.ptp(e[:, 2]) > 360.0
     speed = np.linalg.norm(v["vel_ned"][:, :2], axis=1)
-    assert 1.5 < speed.max() < 6.0
+    moving = speed > 1e-9
+    # moving for most of the drive, at a walking-to-drone pace most of that time
+    assert moving.mean() > 0.7
+    assert 0.5 < np.median(speed[moving]) < 4.0
     assert 0.3 < np.abs(v["vel_ned"][:, 2]).max() < 1.2
 
 

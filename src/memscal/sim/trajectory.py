@@ -16,7 +16,7 @@ integrate true rates and specific force by quadrature (memscal.sim.imu).
 ``AgileKinematics`` (``make_agile``) is handheld or drone-like motion instead of a car's:
 sums of sinusoids in NED position and in the Euler angles, gated by C3 smooth stops.
 
-Public names: SmoothSteps, Kinematics, DriveKinematics, ConstantTurnKinematics,
+Public names: SmoothSteps, Kinematics, CarKinematics, DriveKinematics, ConstantTurnKinematics,
 AgileKinematics, make_drive, make_agile, Drive.
 """
 
@@ -81,7 +81,16 @@ class SmoothSteps:
 
 
 class Kinematics(ABC):
-    """Interface: controls and their derivatives at times t, all arrays like t."""
+    """Interface of a motion: what memscal.sim.imu integrates, at times t (arrays like t)."""
+
+    @abstractmethod
+    def vehicle(self, t) -> dict[str, np.ndarray]:
+        """NED velocity (m/s), its time derivative (m/s^2), Euler angles body to NED (roll,
+        pitch, yaw, rad) and their rates (rad/s): keys vel_ned, acc_ned, euler, euler_rate."""
+
+
+class CarKinematics(Kinematics):
+    """A car: speed, heading and grade (the controls) with a suspension's pitch and roll."""
 
     @abstractmethod
     def controls(self, t):
@@ -106,7 +115,7 @@ class Kinematics(ABC):
 
 
 @dataclass
-class DriveKinematics(Kinematics):
+class DriveKinematics(CarKinematics):
     """A drive given by SmoothSteps of speed, heading and grade."""
 
     speed: SmoothSteps
@@ -121,7 +130,7 @@ class DriveKinematics(Kinematics):
 
 
 @dataclass
-class ConstantTurnKinematics(Kinematics):
+class ConstantTurnKinematics(CarKinematics):
     """Constant speed (m/s) and constant turn rate (rad/s) on level ground: a circle."""
 
     speed_m_s: float
@@ -180,9 +189,6 @@ class AgileKinematics(Kinematics):
             gap = self._starts[k] - self._starts[k - 1] - self.blend_s
             s_start[k] = s_start[k - 1] + 0.5 * self.blend_s + m_before[k] * gap
         self._m_before, self._s_start = m_before, s_start
-
-    def controls(self, t):
-        raise NotImplementedError("agile motion has no car controls; use vehicle()")
 
     def gate(self, t):
         """Motion rate m (-), its time derivative (1/s) and the motion time s (s) at t."""
