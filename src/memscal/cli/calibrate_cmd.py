@@ -9,8 +9,9 @@ import time
 import numpy as np
 
 from memscal.cli.fit_lines import fit_lines
+from memscal.cli.tuning_options import add_tuning_options, tuning_options
 from memscal.coefficients import load_coefficients, save_coefficients
-from memscal.graph.config import SmootherConfig
+from memscal.graph.config import SmootherConfig, tuning_fields
 from memscal.progress import Progress
 
 
@@ -59,19 +60,7 @@ def register(sub) -> None:
     p.add_argument("--stamps-as-logged", action="store_true",
                    help="use the IMU stamps as logged, not regularized against the sample "
                         "counter (docs/timing.md)")
-    p.add_argument("--estimate", metavar="GROUPS",
-                   help="estimate only these parameter groups, comma-separated, holding the "
-                        "rest at the prior (bias, scale, misalignment, drift, time-offset; "
-                        "e.g. bias,misalignment for a bias + small-mounting model); default "
-                        "all")
-    p.add_argument("--auto-hold", action="store_true",
-                   help="hold the matrix element of every bias/matrix pair the drive cannot "
-                        "separate (|correlation| > 0.95: on a car drive the accelerometer "
-                        "biases against the gravity column) and solve again")
-    p.add_argument("--adapt-reference", choices=("auto", "always", "never"), default="auto",
-                   help="fit the reference's error model (white and Gauss-Markov parts per "
-                        "family) to the residuals and solve again: auto (default) when the "
-                        "data contradict the assumed model, always, or never")
+    add_tuning_options(p)
     p.add_argument("--solver", choices=("isam2", "lm"), default="isam2",
                    help="solver of the final relinearization passes (default isam2, QR)")
     p.add_argument("--truth", metavar="TRUTH.json",
@@ -87,7 +76,6 @@ def register(sub) -> None:
 
 def run(args) -> int:
     from memscal.graph import calibrate_file
-    from memscal.graph.groups import parse_groups
     from memscal.graph.result import compare_with_truth
 
     cfg = SmootherConfig(keyframe_dt_s=args.keyframe_dt, chunk_keyframes=args.chunk,
@@ -99,10 +87,7 @@ def run(args) -> int:
                          use_standstill=args.standstill, final_solver=args.solver,
                          estimate_time_offset=not args.no_time_offset,
                          regularize_stamps=not args.stamps_as_logged,
-                         estimate_groups=parse_groups(args.estimate) if args.estimate
-                         else None, auto_hold=args.auto_hold,
-                         adapt_reference_errors={"auto": "auto", "always": True,
-                                                 "never": False}[args.adapt_reference])
+                         **tuning_fields(tuning_options(args)))
     factory = load_coefficients(args.factory) if args.factory else None
     truth = load_coefficients(args.truth) if args.truth else None
     noise = None

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import time
 
+from memscal.cli.tuning_options import add_tuning_options, tuning_options
 from memscal.errors import MemscalError
 from memscal.jsonfile import write_text_atomic
 from memscal.progress import Progress
@@ -60,12 +61,7 @@ def register(sub) -> None:
     p.add_argument("--standstill", action="store_true",
                    help="use the stretches at rest (shared heading, zero velocity; see "
                         "memscal calibrate --help)")
-    p.add_argument("--estimate", metavar="GROUPS",
-                   help="estimate only these parameter groups (see memscal calibrate --help)")
-    p.add_argument("--auto-hold", action="store_true",
-                   help="hold inseparable matrix elements (see memscal calibrate --help)")
-    p.add_argument("--adapt-reference", choices=("auto", "always", "never"),
-                   help="reference error model adaptation (see memscal calibrate --help)")
+    add_tuning_options(p)
     p.add_argument("--instance", metavar="ID", help="service instance (default least busy)")
     p.add_argument("--chunk-bytes", type=int, default=1 << 20, metavar="N",
                    help="upload chunk size (default 1 MiB)")
@@ -133,15 +129,7 @@ def _options(args) -> dict:
         opts["use_attitude"] = True
     if args.standstill:
         opts["use_standstill"] = True
-    if args.estimate:
-        from memscal.graph.groups import parse_groups
-
-        parse_groups(args.estimate)
-        opts["estimate_groups"] = args.estimate
-    if args.auto_hold:
-        opts["auto_hold"] = True
-    if args.adapt_reference:
-        opts["adapt_reference_errors"] = args.adapt_reference
+    opts.update(tuning_options(args))
     if args.factory:
         opts["factory"] = load_coefficients(args.factory).to_json()
     if args.truth:

@@ -1,6 +1,6 @@
 """Settings of the dynamic-calibration smoother (memscal.graph). SI units.
 
-Public names: SmootherConfig.
+Public names: SmootherConfig, ADAPT_CHOICES, tuning_fields.
 """
 
 from __future__ import annotations
@@ -9,6 +9,24 @@ from dataclasses import dataclass, field
 
 from memscal import reference_model as REF
 from memscal.imu_models import UNKNOWN
+
+#: Values of the adapt_reference_errors option (CLI, job options) and their field values.
+ADAPT_CHOICES = {"auto": "auto", "always": True, "never": False}
+
+
+def tuning_fields(options: dict) -> dict:
+    """SmootherConfig fields of the self-tuning job options (estimate_groups: 'bias,scale',
+    auto_hold, adapt_reference_errors: auto | always | never); absent options are left out."""
+    from memscal.graph.groups import parse_groups
+
+    out = {}
+    if "estimate_groups" in options:
+        out["estimate_groups"] = parse_groups(options["estimate_groups"])
+    if "auto_hold" in options:
+        out["auto_hold"] = bool(options["auto_hold"])
+    if "adapt_reference_errors" in options:
+        out["adapt_reference_errors"] = ADAPT_CHOICES[options["adapt_reference_errors"]]
+    return out
 
 
 @dataclass

@@ -31,8 +31,9 @@ the redundancy is close to one except for slow errors that the inertial data can
 from motion. The fit is iterated with the solve (``Smoother.finish``) until its scales and
 correlation times change by less than ``ADAPT_TOLERANCE``.
 
-Public names: ADAPT_TOLERANCE, MIN_KEYFRAMES, FamilyFit, fit_family, reference_errors,
-to_config, describe.
+Public names: ADAPT_TOLERANCE, MIN_KEYFRAMES, FAMILIES, FamilyFit, FamilyModel, family_model,
+fit_family, fit_all, fit_drift, draw_posterior, posterior_samples, reference_errors,
+to_config, model_of, changed, describe, step.
 """
 
 from __future__ import annotations
@@ -302,9 +303,26 @@ def fit_drift(drift: np.ndarray, draws: list[gtsam.VectorValues], u: np.ndarray,
     return out
 
 
-def _floor(cfg, family: str) -> float:
-    return {"att": cfg.reference_att_floor_rad, "pos": cfg.reference_pos_floor_m,
-            "vel": cfg.reference_vel_floor_m_s}[family]
+@dataclass(frozen=True)
+class FamilyModel:
+    """One reference family's error model as a SmootherConfig holds it: Gauss-Markov and
+    white sigma scales of the reported sigmas, the white floor (rad, m or m/s), tau (s)."""
+
+    gm_scale: float
+    white_scale: float
+    floor: float
+    tau_s: float
+
+
+_FLOORS = {"att": "reference_att_floor_rad", "pos": "reference_pos_floor_m",
+           "vel": "reference_vel_floor_m_s"}
+
+
+def family_model(cfg, family: str) -> FamilyModel:
+    """The error model of family "att" | "pos" | "vel" in SmootherConfig cfg."""
+    p = _FIELDS[family]
+    return FamilyModel(getattr(cfg, f"{p}_sigma_scale"), getattr(cfg, f"{p}_white_scale"),
+                       getattr(cfg, _FLOORS[family]), getattr(cfg, f"{p}_tau_s"))
 
 
 _FIELDS = {"att": "reference_att", "pos": "reference_pos", "vel": "reference_vel"}
@@ -320,12 +338,10 @@ def to_config(cfg, fits: dict[str, FamilyFit]):
 
     kw = {"reference_error_model": "augmented"}
     for f, fit in fits.items():
-        p = _FIELDS[f]
-        kw[f"{p}_sigma_scale"] = step(getattr(cfg, f"{p}_sigma_scale"),
-                                       float(np.sqrt(fit.gm_var)))
-        kw[f"{p}_white_scale"] = step(getattr(cfg, f"{p}_white_scale"),
-                                       float(np.sqrt(fit.white_var)))
-        kw[f"{p}_tau_s"] = step(getattr(cfg, f"{p}_tau_s"), fit.tau_s)
+        p, now = _FIELDS[f], family_model(cfg, f)
+        kw[f"{p}_sigma_scale"] = step(now.gm_scale, float(np.sqrt(fit.gm_var)))
+        kw[f"{p}_white_scale"] = step(now.white_scale, float(np.sqrt(fit.white_var)))
+        kw[f"{p}_tau_s"] = step(now.tau_s, fit.tau_s)
     return replace(cfg, **kw)
 
 
@@ -344,12 +360,10 @@ def model_of(cfg) -> dict[str, dict]:
     """The reference error model a SmootherConfig holds, per family (scales of the
     reported sigmas, tau, floor)."""
     out = {}
-    for f, p in _FIELDS.items():
-        tau = getattr(cfg, f"{p}_tau_s")
-        out[f] = {"factors": cfg.reference_error_model,
-                  "gm_sigma_scale": getattr(cfg, f"{p}_sigma_scale"),
-                  "white_sigma_scale": getattr(cfg, f"{p}_white_scale"),
-                  "tau_s": tau, "floor": _floor(cfg, f)}
+    for f in FAMILIES:
+        m = family_model(cfg, f)
+        out[f] = {"factors": cfg.reference_error_model, "gm_sigma_scale": m.gm_scale,
+                  "white_sigma_scale": m.white_scale, "tau_s": m.tau_s, "floor": m.floor}
     return out
 
 

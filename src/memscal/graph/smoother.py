@@ -128,24 +128,23 @@ def _interval_of_row(row: np.ndarray) -> dict:
     return {"u_a": row[0:3], "u_g": row[3:6], "du_a": row[6:9], "du_g": row[9:12]}
 
 
-def _differenced_cov(phi: np.ndarray, cov: np.ndarray, gm_scale: float, white_scale: float,
-                     floor: float) -> np.ndarray:
+def _differenced_cov(phi: np.ndarray, cov: np.ndarray,
+                     model: reference_fit.FamilyModel) -> np.ndarray:
     """Covariance of e(k+1) - phi e(k) for a reference error e = g + w: the Gauss-Markov
     part's innovation (1 - phi^2) s_g^2 S plus the white part (reported-relative and
     floor) of both samples, (1 + phi^2) (s_w^2 S + floor^2 I). cov: (K, 3, 3) reported."""
     p2 = (phi**2)[:, None, None]
-    white = white_scale**2 * cov + floor**2 * np.eye(3)[None]
-    return (1.0 - p2) * gm_scale**2 * cov + (1.0 + p2) * white
+    white = model.white_scale**2 * cov + model.floor**2 * np.eye(3)[None]
+    return (1.0 - p2) * model.gm_scale**2 * cov + (1.0 + p2) * white
 
 
-def _absolute_scale(gm_ref: bool, tau_over_dt: float, gm_scale: float,
-                    white_scale: float) -> float:
+def _absolute_scale(gm_ref: bool, model: reference_fit.FamilyModel, dt_s: float) -> float:
     """Variance factor of an absolute reference factor: the stationary prior of the first
     keyframe (Gauss-Markov model, s_g^2 + s_w^2), or every keyframe's factor inflated by
     tau / dt (the "inflated" model)."""
     if gm_ref:
-        return gm_scale**2 + white_scale**2
-    return max(1.0, tau_over_dt) * gm_scale**2 + white_scale**2
+        return model.gm_scale**2 + model.white_scale**2
+    return max(1.0, model.tau_s / dt_s) * model.gm_scale**2 + model.white_scale**2
 
 
 def _check_increasing(name: str, rec, buf: _Buffer) -> None:
@@ -564,32 +563,27 @@ class Smoother:
             self._prev_ref = None
         prev = self._prev_ref
         eye = np.eye(3)
-        fams = {"att": (use_att, fx.EA, refk.att_cov_e, cfg.reference_att_sigma_scale,
-                        cfg.reference_att_white_scale, cfg.reference_att_floor_rad,
-                        cfg.reference_att_tau_s),
-                "pos": (cfg.use_position, fx.EP, refk.pos_cov_e, cfg.reference_pos_sigma_scale,
-                        cfg.reference_pos_white_scale, cfg.reference_pos_floor_m,
-                        cfg.reference_pos_tau_s),
-                "vel": (cfg.use_velocity, fx.EV, refk.vel_cov_e, cfg.reference_vel_sigma_scale,
-                        cfg.reference_vel_white_scale, cfg.reference_vel_floor_m_s,
-                        cfg.reference_vel_tau_s)}
+        fams = {f: (used, key, cov, reference_fit.family_model(cfg, f))
+                for f, used, key, cov in (("att", use_att, fx.EA, refk.att_cov_e),
+                                          ("pos", cfg.use_position, fx.EP, refk.pos_cov_e),
+                                          ("vel", cfg.use_velocity, fx.EV, refk.vel_cov_e))}
         for j in range(start, n_kf):
             if not m["on_ref"][j]:
                 continue
             k, t = lo + j, float(m["times"][j])
             white = {}
-            for f, (used, key, cov, s_g, s_w, floor, tau) in fams.items():
+            for f, (used, key, cov, fm) in fams.items():
                 if not used:
                     continue
                 if not values.exists(key(k)):
                     values.insert(key(k), np.zeros(3))
                 # a Gauss-Markov part of at least 1 % of the reported sigma keeps it defined
-                gm = max(s_g, 0.01) ** 2 * cov[j]
-                white[f] = fx.whitening(s_w**2 * cov[j] + floor**2 * eye)
+                gm = max(fm.gm_scale, 0.01) ** 2 * cov[j]
+                white[f] = fx.whitening(fm.white_scale**2 * cov[j] + fm.floor**2 * eye)
                 if prev is None:
                     add(fx.gauss_markov_start(key(k), fx.whitening(gm)), "reference_error_gm")
                 else:
-                    phi = float(np.exp(-(t - prev["t"]) / max(tau, 1e-9)))
+                    phi = float(np.exp(-(t - prev["t"]) / max(fm.tau_s, 1e-9)))
                     add(fx.gauss_markov_step(key(prev["k"]), key(k), phi,
                                              fx.whitening((1.0 - phi**2) * gm + 1e-30 * eye)),
                         "reference_error_gm")
@@ -634,18 +628,10 @@ class Smoother:
             pa = np.exp(-dt / cfg.reference_att_tau_s)
             pp = np.exp(-dt / cfg.reference_pos_tau_s)
             pv = np.exp(-dt / cfg.reference_vel_tau_s)
-            w_att = fx.whitening(_differenced_cov(pa, refk.att_cov_e[jj],
-                                                  cfg.reference_att_sigma_scale,
-                                                  cfg.reference_att_white_scale,
-                                                  cfg.reference_att_floor_rad))
-            w_pos = fx.whitening(_differenced_cov(pp, refk.pos_cov_e[jj],
-                                                  cfg.reference_pos_sigma_scale,
-                                                  cfg.reference_pos_white_scale,
-                                                  cfg.reference_pos_floor_m))
-            w_vel = fx.whitening(_differenced_cov(pv, refk.vel_cov_e[jj],
-                                                  cfg.reference_vel_sigma_scale,
-                                                  cfg.reference_vel_white_scale,
-                                                  cfg.reference_vel_floor_m_s))
+            ma, mp, mv = (reference_fit.family_model(cfg, f) for f in ("att", "pos", "vel"))
+            w_att = fx.whitening(_differenced_cov(pa, refk.att_cov_e[jj], ma))
+            w_pos = fx.whitening(_differenced_cov(pp, refk.pos_cov_e[jj], mp))
+            w_vel = fx.whitening(_differenced_cov(pv, refk.vel_cov_e[jj], mv))
 
         def xhat(d):
             key = fx.X(d["k"])
@@ -668,15 +654,8 @@ class Smoother:
                         "reference_velocity")
             else:
                 # stationary prior of the first keyframe, or (inflated model) every keyframe
-                f_att = _absolute_scale(gm_ref, cfg.reference_att_tau_s / kdt,
-                                        cfg.reference_att_sigma_scale,
-                                        cfg.reference_att_white_scale)
-                f_pos = _absolute_scale(gm_ref, cfg.reference_pos_tau_s / kdt,
-                                        cfg.reference_pos_sigma_scale,
-                                        cfg.reference_pos_white_scale)
-                f_vel = _absolute_scale(gm_ref, cfg.reference_vel_tau_s / kdt,
-                                        cfg.reference_vel_sigma_scale,
-                                        cfg.reference_vel_white_scale)
+                f_att, f_pos, f_vel = (_absolute_scale(gm_ref, reference_fit.family_model(cfg, f),
+                                                       kdt) for f in ("att", "pos", "vel"))
                 if use_att or cfg.use_position:
                     att = refk.att_cov_b[j] * f_att if use_att else np.eye(3) * 1e4
                     pos = refk.pos_cov_b[j] * f_pos if cfg.use_position else np.eye(3) * 1e12

@@ -28,12 +28,13 @@ from typing import Any
 
 from memscal import __version__
 from memscal.errors import MemscalError
+from memscal.graph.config import ADAPT_CHOICES
 from memscal.service import api
 from memscal.service.api import RequestError
 from memscal.service.config import ServiceConfig, zenoh_config
 from memscal.service.jobstore import STATES, JobStore
 from memscal.service.logstore import LogStore
-from memscal.service.worker import ADAPT_VALUES, SMOOTHER_OPTIONS
+from memscal.service.worker import SMOOTHER_OPTIONS
 
 _PR_SET_PDEATHSIG = 1
 _BAD_SEVERITIES = ("fatal", "error")
@@ -100,9 +101,9 @@ def _check_options(options: Any) -> dict:
     if options.get("final_solver", "isam2") not in ("isam2", "lm"):
         raise RequestError("submit: option final_solver must be 'isam2' or 'lm'",
                            "bad_payload")
-    if options.get("adapt_reference_errors", "auto") not in ADAPT_VALUES:
+    if options.get("adapt_reference_errors", "auto") not in ADAPT_CHOICES:
         raise RequestError("submit: option adapt_reference_errors must be one of "
-                           f"{', '.join(ADAPT_VALUES)}", "bad_payload")
+                           f"{', '.join(ADAPT_CHOICES)}", "bad_payload")
     if "estimate_groups" in options:
         from memscal.graph.groups import parse_groups
 

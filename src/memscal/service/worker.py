@@ -39,21 +39,15 @@ SMOOTHER_OPTIONS = {"keyframe_dt_s": float, "chunk_keyframes": int, "use_increme
                     "use_standstill": bool, "final_solver": str,
                     "estimate_time_offset": bool, "regularize_stamps": bool,
                     "estimate_groups": str, "auto_hold": bool, "adapt_reference_errors": str}
-#: adapt_reference_errors option values onto SmootherConfig's
-ADAPT_VALUES = {"auto": "auto", "always": True, "never": False}
 
 
 def smoother_config(options: dict):
-    """SmootherConfig of validated job options (estimate_groups: 'bias,misalignment';
-    adapt_reference_errors: auto | always | never)."""
-    from memscal.graph.config import SmootherConfig
-    from memscal.graph.groups import parse_groups
+    """SmootherConfig of validated job options (memscal.graph.config.tuning_fields for the
+    self-tuning ones)."""
+    from memscal.graph.config import SmootherConfig, tuning_fields
 
     kw = {k: options[k] for k in SMOOTHER_OPTIONS if k in options}
-    if "estimate_groups" in kw:
-        kw["estimate_groups"] = parse_groups(kw["estimate_groups"])
-    if "adapt_reference_errors" in kw:
-        kw["adapt_reference_errors"] = ADAPT_VALUES[kw["adapt_reference_errors"]]
+    kw.update(tuning_fields(options))
     return SmootherConfig(**kw)
 
 

@@ -1,0 +1,42 @@
+"""The self-tuning options that ``memscal calibrate`` and ``memscal submit`` share: which
+parameter groups are estimated, auto-holding, and the reference-model adaptation
+(docs/smoother.md). They become job options (strings and booleans, as the service takes
+them), which memscal.graph.config.tuning_fields turns into SmootherConfig fields.
+
+Public names: add_tuning_options, tuning_options.
+"""
+
+from __future__ import annotations
+
+from memscal.graph.config import ADAPT_CHOICES
+
+
+def add_tuning_options(p) -> None:
+    p.add_argument("--estimate", metavar="GROUPS",
+                   help="estimate only these parameter groups, comma-separated, holding the "
+                        "rest at the prior (bias, scale, misalignment, drift, time-offset; "
+                        "e.g. bias,misalignment for a bias + small-mounting model); default "
+                        "all")
+    p.add_argument("--auto-hold", action="store_true",
+                   help="hold the matrix element of every bias/matrix pair the drive cannot "
+                        "separate (|correlation| > 0.95: on a car drive the accelerometer "
+                        "biases against the gravity column) and solve again")
+    p.add_argument("--adapt-reference", choices=tuple(ADAPT_CHOICES),
+                   help="fit the reference's error model (white and Gauss-Markov parts per "
+                        "family) to the residuals and solve again: auto (default) when the "
+                        "data contradict the assumed model, always, or never")
+
+
+def tuning_options(args) -> dict:
+    """The job options the flags give (only those set); unknown groups are refused here."""
+    from memscal.graph.groups import parse_groups
+
+    opts: dict = {}
+    if args.estimate:
+        parse_groups(args.estimate)
+        opts["estimate_groups"] = args.estimate
+    if args.auto_hold:
+        opts["auto_hold"] = True
+    if args.adapt_reference:
+        opts["adapt_reference_errors"] = args.adapt_reference
+    return opts
