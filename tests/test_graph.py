@@ -55,10 +55,11 @@ def test_preintegrated_deltas_match_the_true_trajectory():
 
 def _interval_mismatch(log):
     """Per keyframe interval, the rotation (rad) and velocity (m/s) between the reference
-    IMU's and the MEMS's preintegrated deltas."""
+    IMU's and the MEMS's preintegrated deltas. The time offset held: the keyframes may then
+    start on the first sample (an estimated offset keeps them TAU_LIN_MAX_S inside)."""
     import gtsam
 
-    cal = Smoother(log.metadata, SmootherConfig())
+    cal = Smoother(log.metadata, SmootherConfig(estimate_time_offset=False))
     cal.add(log.mems, log.reference, log.reference_imu)
     cal._flush_clocks()
     kf = cal._keyframes(final=True)

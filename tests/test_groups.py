@@ -22,8 +22,7 @@ def test_parse_groups_refuses_what_is_not_a_group():
     assert groups.parse_groups("bias, Misalignment") == ("bias", "misalignment")
     with pytest.raises(MemscalError, match=r"unknown group 'biass'.*bias, scale"):
         groups.parse_groups("biass")
-    with pytest.raises(MemscalError, match="lever-arm: not a variable"):
-        groups.parse_groups("bias,lever-arm")
+    assert groups.parse_groups("all,bias") == groups.GROUPS
 
 
 @pytest.fixture(scope="module")
@@ -64,16 +63,17 @@ def test_gravity_column_is_reported_and_auto_held(drive):
     assert held.sigma[5] < 0.3 * full.sigma[5]
 
 
-def test_cli_refuses_a_group_that_is_not_a_variable(drive, tmp_path):
+def test_cli_refuses_an_unknown_group(drive, tmp_path):
     from memscal.io.writer import write_log
 
     path = tmp_path / "d.mcap"
     write_log(path, drive.log)
     proc = subprocess.run([sys.executable, "-m", "memscal", "calibrate", str(path), "--out",
-                           str(tmp_path / "r.json"), "--estimate", "bias,mounting", "--quiet"],
+                           str(tmp_path / "r.json"), "--estimate", "bias,leverarm", "--quiet"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0
-    assert "mounting: not a variable" in proc.stderr and "Traceback" not in proc.stderr
+    assert "unknown group 'leverarm'" in proc.stderr and "lever-arm" in proc.stderr
+    assert "Traceback" not in proc.stderr
     assert not (tmp_path / "r.json").exists()
 
 

@@ -12,7 +12,11 @@ biases. b_gm: per-axis first-order Gauss-Markov drift, db/dt = -A b + G w with w
 noise, A in 1/s, steady-state sigma = G / sqrt(2A) (the paper's eq. 6). n: white noise with
 density ``noise_density`` (rad/s/sqrt(Hz) = rad/sqrt(s), m/s^2/sqrt(Hz) = m/s/sqrt(s)).
 
-Public names: GaussMarkov, SensorCoefficients, CoefficientSet, load_coefficients,
+The matrices are relative to a mounting (the rotation MEMS case -> reference body): the
+document's ``mounting`` where it has one (a calibration that estimated it, memscal.mounting),
+else the declared mounting of the log the coefficients came from.
+
+Public names: GaussMarkov, SensorCoefficients, Mounting, CoefficientSet, load_coefficients,
 save_coefficients, SCHEMA_NAME, SCHEMA_VERSION.
 """
 
@@ -175,6 +179,48 @@ class SensorCoefficients:
 
 
 @dataclass
+class Mounting:
+    """The rotation MEMS case -> reference body the matrices are relative to.
+
+    rpy_rad: (3,) roll, pitch, yaw, rad (memscal.nav.transform.euler_to_dcm);
+    sigma_rad: (3,) or None, 1-sigma of the rotation error about the MEMS axes, rad (the
+    rotation vector of c_est^T c_true, memscal.mounting.rotation_error);
+    estimated: whether a calibration estimated it (else it is the log's declared one);
+    lever_arm_m, lever_arm_sigma_m: (3,) or None, the MEMS sensor's position relative to the
+    reference point in reference body axes, m, where a calibration estimated it
+    (``--estimate lever-arm``), with its 1-sigma.
+    """
+
+    rpy_rad: np.ndarray
+    sigma_rad: np.ndarray | None = None
+    estimated: bool = False
+    lever_arm_m: np.ndarray | None = None
+    lever_arm_sigma_m: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        self.rpy_rad = np.asarray(self.rpy_rad, dtype=float).reshape(3)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"rpy_rad": _tolist(self.rpy_rad), "sigma_rad": _tolist(self.sigma_rad),
+                "estimated": bool(self.estimated), "lever_arm_m": _tolist(self.lever_arm_m),
+                "lever_arm_sigma_m": _tolist(self.lever_arm_sigma_m)}
+
+    @classmethod
+    def from_json(cls, d: Any) -> Mounting:
+        if not isinstance(d, dict):
+            raise CoefficientsError("field 'mounting': expected an object")
+        if "rpy_rad" not in d:
+            raise CoefficientsError("field 'mounting.rpy_rad' is missing")
+        est = d.get("estimated", False)
+        if not isinstance(est, bool):
+            raise CoefficientsError("field 'mounting.estimated': expected true or false")
+        return cls(_vec(d["rpy_rad"], "mounting.rpy_rad", (3,)),
+                   _opt_vec(d.get("sigma_rad"), "mounting.sigma_rad", (3,)), est,
+                   _opt_vec(d.get("lever_arm_m"), "mounting.lever_arm_m", (3,)),
+                   _opt_vec(d.get("lever_arm_sigma_m"), "mounting.lever_arm_sigma_m", (3,)))
+
+
+@dataclass
 class CoefficientSet:
     """Gyro and accelerometer coefficients of one unit, with provenance and free-form report."""
 
@@ -187,6 +233,7 @@ class CoefficientSet:
     created_utc: str = field(
         default_factory=lambda: datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"))
     report: dict[str, Any] = field(default_factory=dict)
+    mounting: Mounting | None = None
 
     @classmethod
     def zero(cls, **kw) -> CoefficientSet:
@@ -204,6 +251,7 @@ class CoefficientSet:
                        "software": f"memscal {__version__}", "created_utc": self.created_utc},
             "gyro": self.gyro.to_json(),
             "accel": self.accel.to_json(),
+            "mounting": None if self.mounting is None else self.mounting.to_json(),
             "report": to_json_types(self.report),
         }
 
@@ -231,6 +279,8 @@ class CoefficientSet:
                 source_detail=str(source.get("detail", "")),
                 created_utc=str(source.get("created_utc", "")),
                 report=doc.get("report") or {},
+                mounting=None if doc.get("mounting") is None else Mounting.from_json(
+                    doc["mounting"]),
             )
         except CoefficientsError as exc:
             raise CoefficientsError(f"{origin}: {exc}") from None

@@ -16,7 +16,8 @@
 - **Prior conflict** (``prior_conflicts``): coefficients that sit several prior sigmas from
   the prior mean (a wrong factory file, a unit worse than its data sheet).
 
-Thresholds are the module's constants. Public names: AXIS_TOLERANCE, LEVER_ARM_MIN_M,
+Thresholds are the module's constants. Public names: AXIS_TOLERANCE, AXIS_SIGNIFICANCE,
+LEVER_ARM_MIN_M,
 PRIOR_CONFLICT_SIGMA, axis_mapping, lever_arm_error, prior_conflicts, describe_map.
 """
 
@@ -30,24 +31,42 @@ AXIS_TOLERANCE = 0.05
 #: Smallest lever-arm error reported, m, and its significance in sigmas of the fit.
 LEVER_ARM_MIN_M = 0.05
 LEVER_ARM_SIGMA = 5.0
+#: Keyframe intervals used by the lever-arm fit change their body rate by at least this
+#: much, rad/s (the others carry no omega x l pattern).
+LEVER_ARM_MIN_TURN_RAD_S = 0.005
 #: Coefficients further than this many prior sigmas from the prior mean are named.
 PRIOR_CONFLICT_SIGMA = 5.0
+#: A deviation of the axis map from identity counts where it exceeds this many of its
+#: standard errors (a car's roll and pitch rotations determine M's x, y columns poorly).
+AXIS_SIGNIFICANCE = 5.0
 #: Intervals used by the axis fit turn by at least this much, rad.
 MIN_TURN_RAD = 0.02
 
 
 def axis_mapping(theta_mems: np.ndarray, theta_ref: np.ndarray) -> dict | None:
-    """The 3x3 map M with theta_mems ~ M theta_ref (rows: per-interval rotation vectors,
-    rad, both in MEMS axes by the declared mounting) over the intervals that turn; None
-    with too few of them."""
+    """The 3x3 map M with theta_mems ~ M theta_ref + b (rows: per-interval rotation vectors,
+    rad, both in MEMS axes by the declared mounting; b the bias's share) over the intervals
+    that turn; None with too few of them. ``max_deviation_from_identity`` counts only the
+    elements the drive determines (beyond AXIS_SIGNIFICANCE standard errors)."""
     sel = np.linalg.norm(theta_ref, axis=1) > MIN_TURN_RAD
     if sel.sum() < 20:
         return None
-    a, b = theta_ref[sel], theta_mems[sel]
-    m, *_ = np.linalg.lstsq(a, b, rcond=None)
-    m = m.T
-    dev = float(np.max(np.abs(m - np.eye(3))))
-    return {"matrix": m.tolist(), "max_deviation_from_identity": dev,
+    # with a constant (the gyro bias times the interval): on a car the roll and pitch
+    # rotations are ~1e-3 rad, and a 20 deg/h bias alone would put 0.1 into M's x, y columns
+    a = np.hstack([theta_ref[sel], np.ones((int(sel.sum()), 1))])
+    b = theta_mems[sel]
+    sol, *_ = np.linalg.lstsq(a, b, rcond=None)
+    m = sol[:3].T
+    resid = b - a @ sol
+    s2 = np.sum(resid**2, axis=0) / max(b.shape[0] - 4, 1)          # per MEMS axis
+    cov_cols = np.linalg.pinv(a.T @ a)[:3, :3]
+    stderr = np.sqrt(np.outer(s2, np.diag(cov_cols)))               # of m[i, j]
+    dev_m = np.abs(m - np.eye(3))
+    # a deviation counts where the drive determines the element (AXIS_SIGNIFICANCE)
+    signif = dev_m > AXIS_SIGNIFICANCE * stderr
+    dev = float(np.max(np.where(signif, dev_m, 0.0)))
+    return {"matrix": m.tolist(), "stderr": stderr.tolist(),
+            "max_deviation_from_identity": dev,
             "determinant": float(np.linalg.det(m)), "intervals": int(sel.sum()),
             "consistent": dev <= AXIS_TOLERANCE}
 
@@ -100,7 +119,7 @@ def lever_arm_error(rot_eb: np.ndarray, dvel_b: np.ndarray, gravity_e: np.ndarra
     rates relative to the Earth; use (K,) intervals with the reference at both ends. None
     without enough turning. ``significant``: |dl| above LEVER_ARM_MIN_M and dl beyond
     LEVER_ARM_SIGMA of the fit (its Mahalanobis length)."""
-    turn = np.linalg.norm(rate_b[1:] - rate_b[:-1], axis=1) > 0.02
+    turn = np.linalg.norm(rate_b[1:] - rate_b[:-1], axis=1) > LEVER_ARM_MIN_TURN_RAD_S
     sel = use & turn
     if sel.sum() < 20:
         return None
@@ -117,7 +136,8 @@ def lever_arm_error(rot_eb: np.ndarray, dvel_b: np.ndarray, gravity_e: np.ndarra
     sig = np.sqrt(np.diag(np.linalg.inv(info)))
     size = float(np.linalg.norm(dl))
     signif = size > LEVER_ARM_MIN_M and float(dl @ info @ dl) > LEVER_ARM_SIGMA**2
-    return {"error_mems_axes_m": dl.tolist(), "sigma_m": sig.tolist(), "norm_m": size,
+    return {"error_mems_axes_m": dl.tolist(), "sigma_m": sig.tolist(),
+            "covariance_m2": np.linalg.inv(info).tolist(), "norm_m": size,
             "intervals": int(sel.sum()), "significant": signif}
 
 

@@ -14,9 +14,11 @@ from memscal.graph.config import ADAPT_CHOICES
 def add_tuning_options(p) -> None:
     p.add_argument("--estimate", metavar="GROUPS",
                    help="estimate only these parameter groups, comma-separated, holding the "
-                        "rest at the prior (bias, scale, misalignment, drift, time-offset; "
-                        "e.g. bias,misalignment for a bias + small-mounting model); default "
-                        "all")
+                        "rest at the prior: bias, scale, misalignment, drift, time-offset, "
+                        "mounting (the MEMS-to-reference rotation, any angle, kept out of the "
+                        "matrices), lever-arm, or 'all'; e.g. bias,mounting for a transfer "
+                        "alignment's model. Default: all but mounting and lever-arm (the "
+                        "log's declared ones are used)")
     p.add_argument("--auto-hold", action="store_true",
                    help="hold the matrix element of every bias/matrix pair the drive cannot "
                         "separate (|correlation| > 0.95: on a car drive the accelerometer "

@@ -9,7 +9,16 @@ second into every factor and take many passes to converge (or none). What a stan
 cannot separate -- the scale factors' share of gravity -- stays in the accelerometer biases
 here and is sorted out by the solve.
 
-Public names: COARSE_MIN_GYRO_SIGMA_RAD_S, coarse_biases, needs_coarse.
+The mounting (``calibrate --estimate ...,mounting``) is found before them, from the motion:
+the rotation that best takes the reference's rotations and velocity changes over 1-s
+intervals (body axes) to the MEMS's (its axes) -- Wahba's problem on both sets of vectors,
+each centred (the constant biases drop out) and weighted to equal total weight. A car drive
+determines it: yaw rates give the z axis, braking and cornering x and y. Any rotation,
+180-degree flips included; what remains (tenths of a degree: scale errors, lever arm, the
+first-order use of 1-s sums) is the smoother's small mounting rotation (memscal.mounting).
+
+Public names: COARSE_MIN_GYRO_SIGMA_RAD_S, MOUNT_MIN_SPREAD, coarse_mounting, coarse_biases,
+needs_coarse.
 """
 
 from __future__ import annotations
@@ -23,6 +32,83 @@ from memscal.nav.interpolate import interpolate_reference
 #: The coarse stage runs where the prior's gyro-bias sigma exceeds this (0.01 deg/s): with a
 #: tighter prior, linearizing at the prior mean is already close enough.
 COARSE_MIN_GYRO_SIGMA_RAD_S = np.deg2rad(0.01)
+#: The mounting needs motion in two directions at least: the second singular value of the
+#: Wahba attitude profile matrix above this fraction of the first.
+MOUNT_MIN_SPREAD = 0.02
+#: Length of the mounting stage's intervals, s.
+MOUNT_INTERVAL_S = 1.0
+
+
+def coarse_mounting(mems: ImuSamples, ref: ReferenceNav | None, meta: LogMetadata
+                    ) -> dict | None:
+    """{"rpy_rad", "c_mount" (MEMS -> reference body), "declared_rpy_rad", "change_deg",
+    "intervals", "spread", "residual_fraction" {gyro, accel}} from the motion in the data;
+    None where the log does not move in two directions (or is too short)."""
+    from memscal.nav import transform
+    from memscal.nav.epochs import outages
+
+    if ref is None or len(ref) < 3 or mems.time_s.size < 100:
+        return None
+    t0, t1 = max(mems.time_s[0], ref.time_s[0]), min(mems.time_s[-1], ref.time_s[-1])
+    edges = np.arange(t0, t1, MOUNT_INTERVAL_S)
+    if edges.size < 30:
+        return None
+    ok = np.ones(edges.size - 1, bool)
+    for times in (ref.time_s, mems.time_s):
+        spacing = float(np.median(np.diff(times)))
+        for a, b in outages(times, spacing):
+            ok &= (edges[1:] <= a) | (edges[:-1] >= b)
+    state = interpolate_reference(ref, edges)
+    c_nb = transform.quat_to_dcm(state["quat_bn"])                    # body -> NED
+    rel = np.einsum("kji,kjl->kil", c_nb[:-1], c_nb[1:])             # C_k^T C_k+1
+    theta_ref = np.array([_log_rot(r) for r in rel])                 # body axes, rad
+    dt = np.diff(edges)
+    g_n = earth.gravity_ned(state["lat_rad"][:-1], state["height_m"][:-1])
+    dv_n = np.diff(state["vel_ned_m_s"], axis=0) - g_n * dt[:, None]
+    c_mid = np.einsum("kij,kjl->kil", c_nb[:-1],
+                      np.array([_exp_rot(0.5 * v) for v in theta_ref]))
+    dv_ref = np.einsum("kji,kj->ki", c_mid, dv_n)                      # body axes, m/s
+    w = theta_ref / dt[:, None]                                        # moved to the sensor
+    arm = np.asarray(meta.lever_arm_m, float)
+    dv_ref += np.cross(w, np.cross(w, arm)) * dt[:, None]
+    cum_th = np.vstack([np.zeros(3), np.cumsum(mems.dtheta_rad, axis=0)])
+    cum_dv = np.vstack([np.zeros(3), np.cumsum(mems.dvel_m_s, axis=0)])
+    idx = np.searchsorted(mems.time_s, edges, side="right")
+    theta_mems, dv_mems = np.diff(cum_th[idx], axis=0), np.diff(cum_dv[idx], axis=0)
+    sets = [(theta_ref[ok], theta_mems[ok]), (dv_ref[ok], dv_mems[ok])]
+    if ok.sum() < 30:
+        return None
+    prof = np.zeros((3, 3))
+    for body, sensor in sets:
+        b, a = body - body.mean(axis=0), sensor - sensor.mean(axis=0)
+        prof += b.T @ a / max(float(np.sum(b * b)), 1e-30)
+    u, sv, vt = np.linalg.svd(prof)
+    spread = float(sv[1] / max(sv[0], 1e-30))
+    if spread < MOUNT_MIN_SPREAD:
+        return None
+    c = u @ np.diag([1.0, 1.0, np.linalg.det(u) * np.linalg.det(vt)]) @ vt
+    resid = {}
+    for name, (body, sensor) in zip(("gyro", "accel"), sets, strict=True):
+        b, a = body - body.mean(axis=0), sensor - sensor.mean(axis=0)
+        resid[name] = float(np.sqrt(np.sum((b - a @ c.T) ** 2) / max(np.sum(b * b), 1e-30)))
+    c_dec = transform.euler_to_dcm(*meta.mounting_rpy_rad)
+    change = float(np.degrees(np.linalg.norm(_log_rot(c_dec.T @ c))))
+    return {"rpy_rad": np.asarray(transform.dcm_to_euler(c), float), "c_mount": c,
+            "declared_rpy_rad": np.asarray(meta.mounting_rpy_rad, float),
+            "change_deg": change, "intervals": int(ok.sum()), "spread": spread,
+            "residual_fraction": resid}
+
+
+def _log_rot(r: np.ndarray) -> np.ndarray:
+    import gtsam
+
+    return np.asarray(gtsam.Rot3.Logmap(gtsam.Rot3(r)))
+
+
+def _exp_rot(v: np.ndarray) -> np.ndarray:
+    import gtsam
+
+    return gtsam.Rot3.Expmap(np.asarray(v, float)).matrix()
 
 
 def coarse_biases(mems: ImuSamples, ref: ReferenceNav | None, meta: LogMetadata

@@ -161,7 +161,7 @@ class SmootherConfig:
     default_gm_tau_s: float = 300.0
     default_gyro_noise_rad_sqrt_s: float = 1e-4
     default_accel_noise_m_s_sqrt_s: float = 1e-3
-    # the parameter groups estimated (memscal.graph.groups.GROUPS); None: all. The others
+    # the parameter groups estimated (memscal.graph.groups.GROUPS); None: DEFAULT_GROUPS. The others
     # are held at the prior (reported as held)
     estimate_groups: tuple[str, ...] | None = None
     # hold the matrix element of every bias/matrix pair correlated beyond

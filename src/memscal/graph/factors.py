@@ -22,7 +22,7 @@ writing d through B and C makes this factor linear in (B(k), B(k+1), C): an exac
 JacobianFactor in a LinearContainerFactor. The paper's increment observations
 ``Theta_MEMS - Theta_ref = B_g dt`` and ``Va_MEMS - Va_ref = B_a dt`` are linear in B(k).
 
-Public names: X, V, B, C_KEY, RB_KEY, CAL_DIM, C_DIM, CAL_NAMES, C_NAMES, SL_TAU,
+Public names: X, V, B, C_KEY, RB_KEY, M_KEY, CAL_DIM, C_DIM, CAL_NAMES, C_NAMES, SL_TAU,
 pseudo_samples, imu_factor, drift_factors, reference_imu_factor, whitening,
 reference_bias_prior, pose_prior, reference_pose_gm_factor, reference_velocity_gm_factor,
 velocity_prior, relative_pose_factor, velocity_change_factor, calibration_prior, linear, S,
@@ -39,6 +39,8 @@ from memscal.nav.transform import skew
 
 C_KEY = gtsam.symbol("c", 0)
 RB_KEY = gtsam.symbol("r", 0)
+#: The mounting's small rotation (rad, MEMS axes, memscal.mounting), when it is estimated.
+M_KEY = gtsam.symbol("m", 0)
 #: Calibration elements of the MEMS unit.
 CAL_DIM = 24
 #: Dimension of C: the calibration and the MEMS-to-reference time offset.
@@ -420,6 +422,19 @@ def standstill_velocity_factor(k: int, sigma_m_s: float):
                                    gtsam.noiseModel.Isotropic.Sigma(3, sigma_m_s))
 
 
-def calibration_prior(mean, sigma):
-    return gtsam.PriorFactorVector(C_KEY, np.asarray(mean, float),
-                                   gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigma, float)))
+def calibration_prior(mean, sigma, mount_sigma_rad: float = 0.0) -> list:
+    """Prior on C: independent elements of ``sigma``; with ``mount_sigma_rad`` > 0 the
+    mounting's small rotation delta (M_KEY, prior N(0, mount_sigma_rad^2 I)) enters both
+    matrices' off-diagonals, C = mean + J delta + e, e ~ N(0, diag(sigma^2)) (J:
+    memscal.mounting.rotation_columns). As two exact linear factors rather than one prior
+    of covariance diag(sigma^2) + s^2 J J^T: with the misalignments held (sigma 1e-9) that
+    covariance spans 15 decades and its Cholesky factor loses the mounting."""
+    mean, sigma = np.asarray(mean, float), np.asarray(sigma, float)
+    if mount_sigma_rad <= 0:
+        return [gtsam.PriorFactorVector(C_KEY, mean, gtsam.noiseModel.Diagonal.Sigmas(sigma))]
+    from memscal.mounting import rotation_columns
+
+    j = np.zeros((C_DIM, 3))
+    j[:CAL_DIM] = rotation_columns()
+    return [linear((C_KEY, np.eye(C_DIM)), (M_KEY, -j), rhs=mean, sigmas=sigma),
+            linear((M_KEY, np.eye(3)), rhs=np.zeros(3), sigmas=np.full(3, mount_sigma_rad))]

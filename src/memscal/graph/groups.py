@@ -8,9 +8,16 @@ Groups (elements of C, memscal.graph.factors.C_NAMES):
 - ``misalignment``: their off-diagonal elements (non-orthogonality and the mounting's small
   angles: a mounting rotation is the antisymmetric part, see docs/coefficients.md);
 - ``drift``: the Gauss-Markov drift (held: its sigma becomes 1e-3 of the model's);
-- ``time-offset``: the MEMS-to-reference time offset beyond the declared one.
-``mounting`` and ``lever-arm`` are not variables of this version (the log declares them;
-memscal.diagnose reports a wrong one).
+- ``time-offset``: the MEMS-to-reference time offset beyond the declared one;
+- ``mounting``: the rotation MEMS case -> reference body, any angle (memscal.mounting: a
+  coarse stage from the motion, then a small rotation shared by both matrices, the
+  variable M_KEY; the result's matrices exclude it). Not estimated by default: the log's
+  declared mounting is used and the matrices hold its small errors. With ``mounting`` but
+  not ``misalignment`` (a transfer alignment's bias + mounting model) the off-diagonals
+  move only together, as that rotation;
+- ``lever-arm``: the MEMS sensor's position relative to the reference point, in outer rounds
+  (memscal.graph.smoother: the velocity-change fit of memscal.diagnose moves the arm and the
+  log is solved again). Not estimated by default (the declared arm is used).
 
 A held element keeps its prior mean with a sigma of HELD_FRACTION of its prior sigma, and
 the report lists it as held. Auto-holding (``auto_hold``) holds the matrix element of every
@@ -18,7 +25,8 @@ bias/matrix pair whose posterior correlation exceeds CORRELATION_LIMIT: on a car
 accelerometer bias against the matrix column of gravity (z), which a bias + mounting model
 (a transfer alignment) never estimates; the biases then carry that column's share.
 
-Public names: GROUPS, NOT_VARIABLES, HELD_FRACTION, CORRELATION_LIMIT, held_elements,
+Public names: GROUPS, DEFAULT_GROUPS, HELD_FRACTION, CORRELATION_LIMIT,
+held_elements,
 parse_groups, correlated_pairs.
 """
 
@@ -29,8 +37,10 @@ import numpy as np
 from memscal.errors import MemscalError
 from memscal.graph import factors as fx
 
-GROUPS = ("bias", "scale", "misalignment", "drift", "time-offset")
-NOT_VARIABLES = ("mounting", "lever-arm")
+GROUPS = ("bias", "scale", "misalignment", "drift", "time-offset", "mounting", "lever-arm")
+#: Groups of the default calibration (no --estimate): the log declares the mounting and the
+#: lever arm.
+DEFAULT_GROUPS = ("bias", "scale", "misalignment", "drift", "time-offset")
 #: A held element's prior sigma, as a fraction of the configured one.
 HELD_FRACTION = 1e-6
 #: |correlation| of a bias with a matrix element above which the pair is reported (and,
@@ -39,13 +49,12 @@ CORRELATION_LIMIT = 0.95
 
 
 def parse_groups(text: str) -> tuple[str, ...]:
-    """'bias,misalignment' -> ('bias', 'misalignment'), refusing unknown names."""
+    """'bias,misalignment' -> ('bias', 'misalignment'); 'all' -> GROUPS; unknown names
+    refused."""
     names = tuple(x.strip().lower() for x in text.split(",") if x.strip())
+    if "all" in names:
+        names = tuple(dict.fromkeys([*GROUPS, *(n for n in names if n != "all")]))
     for n in names:
-        if n in NOT_VARIABLES:
-            raise MemscalError(f"--estimate {n}: not a variable of this version (declare it "
-                               "in the log's metadata; the result's diagnostics say when it "
-                               "is wrong)")
         if n not in GROUPS:
             raise MemscalError(f"--estimate: unknown group {n!r} (groups: {', '.join(GROUPS)})")
     if not names:

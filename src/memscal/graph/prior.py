@@ -71,6 +71,25 @@ class CalibrationPrior:
     applied: CoefficientSet | None
     held: list[str]               # elements of C held at the prior (memscal.graph.groups)
     gm_from_defaults: tuple[bool, bool]   # (accel, gyro) drift model from the defaults
+    #: sigma (rad) of the mounting's small rotation (memscal.mounting) when it is estimated:
+    #: the prior covariance gains mount_sigma_rad^2 J J^T, J = rotation_columns()
+    mount_sigma_rad: float = 0.0
+
+    def covariance(self) -> np.ndarray:
+        """(25, 25) prior covariance of C: the independent elements' sigmas, plus the
+        mounting rotation shared by both matrices' off-diagonals when it is estimated (for
+        reports; the graph takes it as two factors, memscal.graph.factors.calibration_prior)."""
+        from memscal.mounting import rotation_columns
+
+        cov = np.diag(self.sigma**2)
+        if self.mount_sigma_rad > 0:
+            j = rotation_columns()
+            cov[:fx.CAL_DIM, :fx.CAL_DIM] += self.mount_sigma_rad**2 * j @ j.T
+        return cov
+
+    def marginal_sigma(self) -> np.ndarray:
+        """(25,) sqrt of the prior covariance's diagonal."""
+        return np.sqrt(np.diag(self.covariance()))
 
     def hold(self, index: int) -> None:
         """Hold element ``index`` of C at its prior mean from now on."""
@@ -126,9 +145,12 @@ class CalibrationPrior:
         gn = noise(doc.gyro if doc else None, cfg.default_gyro_noise_rad_sqrt_s)
         an = noise(doc.accel if doc else None, cfg.default_accel_noise_m_s_sqrt_s)
         gm_sigma = np.concatenate([as_, gs]) * (1e-3 if drift_held else 1.0)
+        from memscal.mounting import MOUNT_PRIOR_SIGMA_RAD
+
+        mount = MOUNT_PRIOR_SIGMA_RAD if "mounting" in (cfg.estimate_groups or ()) else 0.0
         return cls(mean, sigma, gm_sigma, aa, ga, max(gn, 1e-8),
                    max(an, 1e-6), 1e-3, source, applied, [fx.C_NAMES[i] for i in held],
-                   (a_def, g_def))
+                   (a_def, g_def), mount)
 
     def names(self) -> list[str]:
         return list(fx.C_NAMES)

@@ -2,7 +2,7 @@
 observability of each coefficient, identified drift models (eq. 6), residual statistics and
 solver information.
 
-Public names: CalibrationResult, compare_with_truth.
+Public names: CalibrationResult, compare_with_truth, lever_arm_fit.
 """
 
 from __future__ import annotations
@@ -40,16 +40,28 @@ class CalibrationResult:
     def build(cls, smoother, est, cov, graph, kinds, m, lin, history,
               rb_cov=None) -> CalibrationResult:
         c = est.atVector(fx.C_KEY)
+        prior = smoother.prior
+        prior_mean, prior_sigma = prior.mean, prior.marginal_sigma()
+        mount_doc, mount_report = None, None
+        if getattr(smoother, "mounting_stage", None) is not None:
+            c, cov, prior_mean, prior_sigma, mount_doc, mount_report = _split_mounting(
+                smoother, c, cov)
+        lever = getattr(smoother, "lever_arm", None)
+        if lever is not None and lever["estimated"]:
+            from memscal.coefficients import Mounting
+
+            mount_doc = mount_doc or Mounting(smoother.meta.mounting_rpy_rad)
+            mount_doc.lever_arm_m = np.asarray(lever["lever_arm_m"])
+            mount_doc.lever_arm_sigma_m = np.asarray(lever["sigma_m"])
         sig = np.sqrt(np.diag(cov))
         rb = (est.atConstantBias(fx.RB_KEY).vector().tolist() if est.exists(fx.RB_KEY)
               else None)
         rb_sigma = None if rb_cov is None else np.sqrt(np.diag(rb_cov)).tolist()
-        prior = smoother.prior
         drift = lin.drift
         kf_dt = smoother.cfg.keyframe_dt_s
         gm_g = identify_gauss_markov(drift[:, 3:], kf_dt)
         gm_a = identify_gauss_markov(drift[:, :3], kf_dt)
-        ratio = sig[:fx.CAL_DIM] / prior.sigma[:fx.CAL_DIM]
+        ratio = sig[:fx.CAL_DIM] / prior_sigma[:fx.CAL_DIM]
         residuals = _residuals(graph, est, kinds)
         meta = smoother.meta
         coeffs = CoefficientSet(
@@ -64,7 +76,8 @@ class CalibrationResult:
                                      gauss_markov=gm_a,
                                      noise_density=np.full(3, prior.accel_noise)),
             unit_serial=meta.unit_serial, imu_model=meta.imu_model, source_kind="smoother",
-            source_detail="memscal.graph factor-graph smoother (iSAM2 + full relinearization)")
+            source_detail="memscal.graph factor-graph smoother (iSAM2 + full relinearization)",
+            mounting=mount_doc)
         cfg = smoother.cfg
         weak = [n for n, r in zip(fx.CAL_NAMES, ratio, strict=True) if r > 0.5]
         report = {
@@ -112,7 +125,7 @@ class CalibrationResult:
             "standstill": _standstill_report(smoother, graph, est),
             "timing": _timing_report(smoother, m),
             "estimated": {"groups": list(cfg.estimate_groups) if cfg.estimate_groups
-                          else list(groups.GROUPS),
+                          else list(groups.DEFAULT_GROUPS),
                           "held_at_prior": list(prior.held),
                           "auto_held": getattr(smoother, "auto_held", []),
                           "sigma_before_holding": None if getattr(
@@ -128,14 +141,24 @@ class CalibrationResult:
             "drift_model": getattr(smoother, "drift_model", None),
             "coarse": _json_coarse(getattr(smoother, "coarse", None)),
             "time_offset": _time_offset_report(smoother, c, sig),
+            "lever_arm": lever or {"estimated": False,
+                                   "lever_arm_m": np.asarray(meta.lever_arm_m).tolist(),
+                                   "note": "the log's declared lever arm (reference body "
+                                           "axes, m)"},
+            "mounting": mount_report or {
+                "estimated": False,
+                "rpy_deg": np.degrees(meta.mounting_rpy_rad).tolist(),
+                "note": "the log's declared mounting; the matrices' antisymmetric parts hold "
+                        "any small error of it (calibrate --estimate ...,mounting to "
+                        "estimate it)"},
             "covariance": cov[:fx.CAL_DIM, :fx.CAL_DIM].tolist(),
             "covariance_order": list(fx.CAL_NAMES),
         }
-        report["diagnostics"] = _diagnostics(smoother, m, c, prior)
+        report["diagnostics"] = _diagnostics(smoother, m, c, prior_mean, prior_sigma)
         report["quality"] = assess(residuals, notes=report["timing"]["warnings"],
                                    causes=_causes(report))
         return cls(coeffs, c[:fx.CAL_DIM], cov[:fx.CAL_DIM, :fx.CAL_DIM],
-                   prior.sigma[:fx.CAL_DIM], smoother.kf.time_s,
+                   prior_sigma[:fx.CAL_DIM], smoother.kf.time_s,
                    drift, smoother.partials, report)
 
 
@@ -172,7 +195,79 @@ def _standstill_report(smoother, graph, est) -> dict:
                     "more than that: calibrate again without --standstill"}
 
 
-def _diagnostics(smoother, m: dict, c: np.ndarray, prior) -> dict:
+def lever_arm_fit(meta, m: dict) -> dict | None:
+    """memscal.diagnose.lever_arm_error on a pass's measurements ``m``, with the error and
+    its covariance also in reference body axes (``error_reference_axes_m``,
+    ``covariance_reference_axes_m2``)."""
+    refk, on_ref = m["ref"], np.asarray(m["on_ref"], bool)
+    lever = diagnose.lever_arm_error(refk.rot_eb, m["dvel"], refk.gravity_e[:-1], m["dt"],
+                                     refk.vel_e, m["rate_b"], on_ref[:-1] & on_ref[1:])
+    if lever is not None:
+        c_mount = transform.euler_to_dcm(*meta.mounting_rpy_rad)
+        lever["error_reference_axes_m"] = (c_mount @ np.asarray(
+            lever["error_mems_axes_m"])).tolist()
+        lever["covariance_reference_axes_m2"] = (
+            c_mount @ np.asarray(lever["covariance_m2"]) @ c_mount.T).tolist()
+    return lever
+
+
+def _split_mounting(smoother, c, cov):
+    """The estimated mounting out of the matrices (memscal.mounting.split): (c, cov, prior
+    mean, prior sigmas) with the matrices relative to the estimated mounting, the document's
+    Mounting and the report's entry. smoother.meta's mounting is the coarse stage's (or the
+    declared one where the log did not move enough for it)."""
+    from memscal import mounting as mt
+    from memscal.coefficients import Mounting
+
+    stage, meta, prior = smoother.mounting_stage, smoother.meta, smoother.prior
+    lin = np.zeros((fx.C_DIM + 3, fx.C_DIM))
+    lin[:fx.CAL_DIM, :fx.CAL_DIM] = mt.split_linear()[:fx.CAL_DIM]
+    lin[fx.CAL_DIM:fx.C_DIM, fx.CAL_DIM:] = np.eye(fx.C_DIM - fx.CAL_DIM)
+    lin[fx.C_DIM:, :fx.CAL_DIM] = mt.split_direction()
+    if "misalignment" in smoother.cfg.estimate_groups:
+        r, kg, ka = mt.split(c[fx.SL_KG].reshape(3, 3), c[fx.SL_KA].reshape(3, 3))
+    else:
+        # bias + mounting: the graph's rotation is linear (C = mean + J delta), so is its
+        # inverse; the exact split would leave delta^2 / 2 in the held matrices
+        v = lin @ c
+        r = mt.exp_rotation(v[fx.C_DIM:])
+        kg, ka = v[fx.SL_KG].reshape(3, 3), v[fx.SL_KA].reshape(3, 3)
+    full = lin @ cov @ lin.T
+    # the prior's shared rotation goes wholly into the mounting (lin @ J = [0; I]): added
+    # there, not carried through the matrices, where it would cancel to rounding noise
+    pfull = (lin * prior.sigma**2) @ lin.T
+    pfull[fx.C_DIM:, fx.C_DIM:] += prior.mount_sigma_rad**2 * np.eye(3)
+    c = c.copy()
+    c[fx.SL_KG], c[fx.SL_KA] = kg.ravel(), ka.ravel()
+    pm = (lin @ prior.mean)[:fx.C_DIM]
+    c_total = mt.dcm(meta.mounting_rpy_rad) @ r
+    rpy = np.asarray(transform.dcm_to_euler(c_total), float)
+    sigma = np.sqrt(np.diag(full[fx.C_DIM:, fx.C_DIM:]))
+    coarse = stage["coarse"]
+    c_dec = mt.dcm(stage["declared_rpy_rad"])
+    report = {
+        "estimated": True,
+        "rpy_deg": np.degrees(rpy).tolist(), "sigma_deg": np.degrees(sigma).tolist(),
+        "declared_rpy_deg": np.degrees(stage["declared_rpy_rad"]).tolist(),
+        "change_from_declared_deg": float(np.degrees(np.linalg.norm(
+            mt.rotation_error(c_dec, c_total)))),
+        "small_rotation_deg": np.degrees(mt.rotation_error(np.eye(3), r)).tolist(),
+        "prior_sigma_deg": float(np.degrees(smoother.prior.mount_sigma_rad)),
+        "coarse": None if coarse is None else {
+            "rpy_deg": np.degrees(coarse["rpy_rad"]).tolist(),
+            "intervals": coarse["intervals"], "spread": coarse["spread"],
+            "residual_fraction": coarse["residual_fraction"]},
+        "note": "rotation MEMS case -> reference body; sigma_deg: the rotation error about "
+                "the MEMS axes. The matrices are relative to it: the rotation both triads "
+                "share is the mounting, asym(Kg) + asym(Ka) = 0 (docs/coefficients.md)"
+                + ("" if coarse is not None else "; the log did not move enough for the "
+                   "coarse stage: linearized about the declared mounting")}
+    return (c, full[:fx.C_DIM, :fx.C_DIM], pm, np.sqrt(np.diag(pfull))[:fx.C_DIM],
+            Mounting(rpy, sigma, True), report)
+
+
+def _diagnostics(smoother, m: dict, c: np.ndarray, prior_mean: np.ndarray,
+                 prior_sigma: np.ndarray) -> dict:
     """memscal.diagnose on the final solution: the axis map of the MEMS against the
     reference's rotations, the lever-arm pattern in the velocity residuals, coefficients far
     from their prior."""
@@ -185,12 +280,7 @@ def _diagnostics(smoother, m: dict, c: np.ndarray, prior) -> dict:
     cs = np.cumsum(m["split"].dtheta_rad, axis=0)
     rel = m["split"].index
     axes = diagnose.axis_mapping((cs[rel[1:]] - cs[rel[:-1]])[both], theta_ref[both])
-    lever = diagnose.lever_arm_error(refk.rot_eb, m["dvel"], refk.gravity_e[:-1], m["dt"],
-                                     refk.vel_e, m["rate_b"], both)
-    if lever is not None:
-        c_mount = transform.euler_to_dcm(*smoother.meta.mounting_rpy_rad)
-        lever["error_reference_axes_m"] = (c_mount @ np.asarray(
-            lever["error_mems_axes_m"])).tolist()
+    lever = lever_arm_fit(smoother.meta, m)
     xc = None
     rimu = smoother._rimu.get()
     if not smoother.cfg.estimate_time_offset and rimu is not None:
@@ -206,7 +296,7 @@ def _diagnostics(smoother, m: dict, c: np.ndarray, prior) -> dict:
             xc = None
     return {"axis_mapping": axes, "lever_arm": lever, "time_offset_by_correlation": xc,
             "prior_conflicts": diagnose.prior_conflicts(
-                c[:fx.CAL_DIM], prior.mean[:fx.CAL_DIM], prior.sigma[:fx.CAL_DIM],
+                c[:fx.CAL_DIM], prior_mean[:fx.CAL_DIM], prior_sigma[:fx.CAL_DIM],
                 list(fx.CAL_NAMES))}
 
 
@@ -226,16 +316,19 @@ def _causes(report: dict) -> list[tuple[str, str]]:
                     "let it be estimated"))
     ax = d["axis_mapping"]
     if ax is not None and not ax["consistent"] and not offset_wrong:
+        fix = ("fix the axis mapping in the log (a rotation cannot mirror axes)"
+               if ax["determinant"] < 0 else "fix the mounting in the log or estimate it "
+               "(calibrate --estimate all)")
         out.append(("fail", f"axis mapping or mounting: {diagnose.describe_map(ax['matrix'])}"
-                    " (the MEMS rotations against the reference's, declared mounting "
-                    "applied); fix the axis mapping or the mounting in the log"))
+                    f" (the MEMS rotations against the reference's, declared mounting "
+                    f"applied); {fix}"))
     la = d["lever_arm"]
     if la is not None and la["significant"] and not offset_wrong and not out:
         e = np.asarray(la["error_reference_axes_m"])
         out.append(("fail", "lever arm: the MEMS and reference velocity changes differ by "
                     f"Delta[R (omega x dl)]: the true lever arm looks {np.round(e, 3).tolist()} "
                     f"m (reference body axes, |dl| = {la['norm_m']:.2f} m) from the declared "
-                    "one"))
+                    "one; fix it in the log or estimate it (calibrate --estimate all)"))
     pc = d["prior_conflicts"]
     if pc and not out:
         names = ", ".join(f"{p['name']} ({p['prior_sigmas']:+.0f} sigma)" for p in pc[:4])
@@ -320,14 +413,40 @@ def _residuals(graph, est, kinds) -> dict:
 
 
 def compare_with_truth(result: CalibrationResult, truth: CoefficientSet) -> dict:
-    """Errors of the estimate against a known truth, in units and in sigmas."""
-    t = np.concatenate([truth.gyro.bias, truth.accel.bias, truth.gyro.matrix.ravel(),
-                        truth.accel.matrix.ravel()])
+    """Errors of the estimate against a known truth, in units and in sigmas. The truth's
+    matrices are taken relative to its ``mounting`` (else to the estimate's declared one),
+    re-expressed relative to the estimate's mounting and, where the estimate's mounting
+    was estimated, split the same way (memscal.mounting); the mounting's error is then
+    reported on its own ("mounting")."""
+    from memscal import mounting as mt
+
+    mr = result.report.get("mounting") or {}
+    est_m = result.coefficients.mounting
+    c_est = mt.dcm(est_m.rpy_rad if est_m is not None
+                   else np.radians(mr.get("rpy_deg", np.zeros(3))))
+    c_truth = c_est if truth.mounting is None else mt.dcm(truth.mounting.rpy_rad)
+    if truth.mounting is None and mr.get("estimated"):
+        c_truth = mt.dcm(np.radians(mr["declared_rpy_deg"]))
+    kg = mt.express(truth.gyro.matrix, c_truth, c_est)
+    ka = mt.express(truth.accel.matrix, c_truth, c_est)
+    mount = None
+    if mr.get("estimated"):
+        r, kg, ka = mt.split(kg, ka)
+        e = mt.rotation_error(np.eye(3), r)      # truth's rotation from the estimate's
+        sig = np.radians(np.asarray(mr["sigma_deg"]))
+        mount = {"error_deg": np.degrees(e).tolist(), "error_sigma": (e / sig).tolist(),
+                 "within_3_sigma": int(np.sum(np.abs(e / sig) <= 3.0))}
+    t = np.concatenate([truth.gyro.bias, truth.accel.bias, kg.ravel(), ka.ravel()])
     err = result.calibration - t
     nsig = err / result.sigma
-    within = np.abs(nsig) <= 3.0
+    # held elements are the prior, not estimates: their sigma promises nothing
+    held = set((result.report.get("estimated") or {}).get("held_at_prior", []))
+    use = np.array([n not in held for n in fx.CAL_NAMES])
+    within = np.abs(nsig[use]) <= 3.0
+    e, p = err[use], result.covariance[np.ix_(use, use)]
     return {"error": dict(zip(fx.CAL_NAMES, err.tolist(), strict=True)),
             "error_sigma": dict(zip(fx.CAL_NAMES, nsig.tolist(), strict=True)),
             "within_3_sigma": int(within.sum()), "coefficients": int(within.size),
+            "held": int((~use).sum()),
             "fraction_within_3_sigma": float(within.mean()),
-            "nees": float(err @ np.linalg.solve(result.covariance, err))}
+            "nees": float(e @ np.linalg.solve(p, e)), "mounting": mount}

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import gtsam
 import numpy as np
@@ -48,6 +48,15 @@ class PartialEstimate:
     sigma: np.ndarray             # (24,) 1-sigma
 
 
+#: Lever-arm rounds (calibrate --estimate ...,lever-arm): at most this many re-solves, and
+#: none once the fit's correction is within this Mahalanobis length of zero.
+LEVER_ARM_ROUNDS = 3
+LEVER_ARM_CONVERGENCE = 1.0
+#: The largest time offset (s) the MEMS stamps are moved by when relinearizing; larger
+#: offsets are declared in the log (mems_time_offset_s).
+TAU_LIN_MAX_S = 0.1
+
+
 @dataclass
 class _Lin:
     """Current corrections applied to the data before preintegration."""
@@ -67,8 +76,12 @@ class _Lin:
     @classmethod
     def from_c(cls, c: np.ndarray, drift: np.ndarray,
                att_err: problem.AttitudeErrors | None = None) -> _Lin:
+        # a time offset beyond TAU_LIN_MAX_S is not a lag but a wrong model (an undeclared
+        # flipped mounting drove it to -1 s): the stamps move at most that far, and the
+        # verdict says what is wrong
+        tau = float(np.clip(c[fx.SL_TAU][0], -TAU_LIN_MAX_S, TAU_LIN_MAX_S))
         return cls(c[fx.SL_BG].copy(), c[fx.SL_BA].copy(), c[fx.SL_KG].reshape(3, 3).copy(),
-                   c[fx.SL_KA].reshape(3, 3).copy(), drift, att_err, float(c[fx.SL_TAU][0]))
+                   c[fx.SL_KA].reshape(3, 3).copy(), drift, att_err, tau)
 
 
 class _Buffer:
@@ -245,6 +258,9 @@ class Smoother:
             self._spacing[name] = increments.sample_spacing(time_s[:20000])
         return self._spacing[name]
 
+    def _tau_margin(self) -> float:
+        return TAU_LIN_MAX_S if self.cfg.estimate_time_offset else 0.0
+
     def _keyframes(self, final: bool) -> Epochs | None:
         mems, ref = self._mems.get(), self._ref.get()
         if mems is None or ref is None or len(mems) < 8 or len(ref) < 2:
@@ -256,12 +272,13 @@ class Smoother:
             # keyframes on reference sample instants: the reference factors use its samples
             # as they are (slerp between samples 10 ms apart errs by ~ dt^2/8 |domega/dt|,
             # 4e-6 rad in a turn, as much as the reference's own error change in a second)
-            t_first = max(mems.time_s[0], ref.time_s[0])
+            # (and TAU_LIN_MAX_S inside the MEMS data, where the time offset moves them)
+            t_first = max(mems.time_s[0] + self._tau_margin(), ref.time_s[0])
             if rimu is not None:
                 t_first = max(t_first, rimu.time_s[0])
             j = min(int(np.searchsorted(ref.time_s, t_first - 1e-9)), len(ref) - 1)
             self._t0 = float(ref.time_s[j])
-        t_end = min(mems.time_s[-1], ref.time_s[-1])
+        t_end = min(mems.time_s[-1] - self._tau_margin(), ref.time_s[-1])
         if rimu is not None:
             t_end = min(t_end, rimu.time_s[-1])
         if not final:
@@ -474,7 +491,10 @@ class Smoother:
         if first:
             if init is None:
                 values.insert(fx.C_KEY, pr.mean.copy())
-            add(fx.calibration_prior(pr.mean, pr.sigma), "calibration_prior")
+                if pr.mount_sigma_rad > 0:
+                    values.insert(fx.M_KEY, np.zeros(3))
+            for f in fx.calibration_prior(pr.mean, pr.sigma, pr.mount_sigma_rad):
+                add(f, "calibration_prior")
             if has_rimu:
                 if init is None or not values.exists(fx.RB_KEY):
                     values.insert(fx.RB_KEY, gtsam.imuBias.ConstantBias())
@@ -884,6 +904,47 @@ class Smoother:
                 return f"{name} chi2/dim {r['chi2_per_dim']:.2f} under the assumed model"
         return None
 
+    def _estimate_lever_arm(self, solved: tuple, sigma, history, rnd) -> tuple:
+        """Outer rounds for the lever arm: its fit to the velocity changes of the keyframe
+        intervals (memscal.graph.result.lever_arm_fit: ``Delta[R (omega x dl)]``) moves the
+        arm, the reference is moved to the sensor again and the log re-solved, until the
+        correction is within LEVER_ARM_CONVERGENCE of its own sigmas (Mahalanobis length)
+        or after LEVER_ARM_ROUNDS. The sigma is the last fit's: conditional on the
+        calibration, whose biases and matrices the turns' omega x l pattern does not mimic.
+        ``solved``: (est, cov_of, graph, kinds, m, lin, c_lin) of the last pass; returns
+        the same of the final one."""
+        from memscal.graph.result import lever_arm_fit
+
+        m = solved[4]
+        declared = np.asarray(self.meta.lever_arm_m, float).copy()
+        rounds, cov = [], None
+        for i in range(LEVER_ARM_ROUNDS + 1):
+            fit = lever_arm_fit(self.meta, m)
+            if fit is None:
+                break
+            dl = np.asarray(fit["error_reference_axes_m"])
+            cov = np.asarray(fit["covariance_reference_axes_m2"])
+            z = float(np.sqrt(dl @ np.linalg.solve(cov, dl)))
+            rounds.append({"round": i + 1, "correction_m": dl.tolist(),
+                           "sigma_m": np.sqrt(np.diag(cov)).tolist(), "mahalanobis": z})
+            if z < LEVER_ARM_CONVERGENCE or i == LEVER_ARM_ROUNDS:
+                break
+            self.meta = replace(self.meta, lever_arm_m=self.meta.lever_arm_m + dl)
+            self._static_cache = {}
+            est, _, _, _, _, lin, c_lin = solved
+            solved = self._relinearize(est, lin, c_lin, sigma, history, rnd)
+            m = solved[4]
+        self.lever_arm = {"estimated": cov is not None,
+                          "declared_m": declared.tolist(),
+                          "lever_arm_m": np.asarray(self.meta.lever_arm_m, float).tolist(),
+                          "sigma_m": None if cov is None else np.sqrt(np.diag(cov)).tolist(),
+                          "rounds": rounds,
+                          "note": "reference body axes, MEMS sensor relative to the reference "
+                                  "point; sigma from the last fit (conditional on the "
+                                  "calibration)" if cov is not None else
+                                  "the drive does not turn enough for a fit: the declared arm"}
+        return solved
+
     def _relinearize(self, est, lin: _Lin, c_lin: np.ndarray, sigma: np.ndarray,
                      history: list[dict], rnd: int):
         """Full relinearization passes of the whole log under the current configuration
@@ -967,6 +1028,10 @@ class Smoother:
                 moved = max(moved, self._adapt_drift(lin, draws, rnd, how))
             if moved < reference_fit.ADAPT_TOLERANCE:
                 break
+        self.lever_arm = None
+        if "lever-arm" in (self.cfg.estimate_groups or ()):
+            est, cov_of, graph, kinds, m, lin, c_lin = self._estimate_lever_arm(
+                (est, cov_of, graph, kinds, m, lin, c_lin), sigma, history, rounds + 1)
         self.auto_held: list[dict] = []
         self.sigma_before_holding = None
         if self.cfg.auto_hold:

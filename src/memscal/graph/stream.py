@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterable
+from dataclasses import replace
 
 import numpy as np
 
 from memscal.coefficients import CoefficientSet
 from memscal.graph import factors as fx
-from memscal.graph.coarse import coarse_biases, needs_coarse
+from memscal.graph.coarse import coarse_biases, coarse_mounting, needs_coarse
 from memscal.graph.config import SmootherConfig
 from memscal.graph.smoother import Smoother
 from memscal.io.records import CalibrationLog, LogMetadata
@@ -35,8 +36,16 @@ def _run(meta: LogMetadata, batches: Iterable[tuple[str, object]], cfg: Smoother
     samples and reference solution (the coarse stage of a broad prior, memscal.graph.
     coarse)."""
     factory, meta, noise_report = fill_missing_noise(factory, meta, noise)
+    mount = None
+    if "mounting" in (cfg.estimate_groups or ()):
+        # the large rotation first, from the motion: the smoother linearizes about it
+        mount = {"declared_rpy_rad": np.asarray(meta.mounting_rpy_rad, float),
+                 "coarse": None if head is None else coarse_mounting(*head(), meta)}
+        if mount["coarse"] is not None:
+            meta = replace(meta, mounting_rpy_rad=mount["coarse"]["rpy_rad"])
     cal = Smoother(meta, cfg, factory, progress, expected_end_s=expected_end_s)
     cal.noise_report = noise_report
+    cal.mounting_stage = mount
     if head is not None and needs_coarse(cal.prior.sigma[fx.SL_BG]):
         cal.start_from_coarse(coarse_biases(*head(), meta))
     if counts:

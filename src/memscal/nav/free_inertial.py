@@ -12,7 +12,7 @@ Public names: FreeInertialResult, free_inertial, default_start_s.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -65,11 +65,18 @@ def free_inertial(log: CalibrationLog, coefficients: CoefficientSet | None = Non
                   vertical: str = "aided", gyro_drift_rad_s=None,
                   accel_drift_m_s2=None) -> FreeInertialResult:
     """Navigate the MEMS data freely from ``start_s`` with ``coefficients`` (the errors that
-    remain in the logged MEMS data) removed; optional per-sample drift series (N, 3) over the
-    whole MEMS log are removed too. MEMS times are put on the reference's clock first
-    (``CalibrationLog.on_reference_clock``)."""
+    remain in the logged MEMS data) removed, the MEMS mounted as the coefficients' mounting
+    says where they have one (else as the log declares); optional per-sample drift series
+    (N, 3) over the whole MEMS log are removed too. MEMS times are put on the reference's
+    clock first (``CalibrationLog.on_reference_clock``)."""
     log = log.on_reference_clock()
     mems, ref, meta = log.mems, log.reference, log.metadata
+    if coefficients is not None and coefficients.mounting is not None:
+        # the matrices are relative to the document's mounting (an estimated one)
+        mt = coefficients.mounting
+        meta = replace(meta, mounting_rpy_rad=mt.rpy_rad,
+                       lever_arm_m=meta.lever_arm_m if mt.lever_arm_m is None
+                       else mt.lever_arm_m)
     t0 = default_start_s(log) if start_s is None else float(start_s)
     t_lo = max(ref.time_s[0], mems.time_s[0])
     t_hi = min(ref.time_s[-1], mems.time_s[-1]) if end_s is None else float(end_s)

@@ -41,7 +41,7 @@ import numpy as np
 from numba import njit
 
 from memscal import __version__
-from memscal.coefficients import CoefficientSet, SensorCoefficients
+from memscal.coefficients import CoefficientSet, Mounting, SensorCoefficients
 from memscal.io.records import CalibrationLog, GnssFixes, ImuSamples, LogMetadata, ReferenceNav
 from memscal.nav import transform
 from memscal.sim import imu, profiles, trajectory
@@ -419,6 +419,7 @@ def simulate_independent(cfg: IndependentConfig,
     log = CalibrationLog(meta, mems, reference, ref_imu, gnss)
     r_res = c_true.T @ c_dec
     eff = truth if np.allclose(r_res, np.eye(3), atol=1e-15) else _effective_truth(truth, r_res)
+    eff.mounting = Mounting(np.deg2rad(mount_dec))     # the frame of eff's matrices
     traj_ref = imu.TrueTrajectory(tr, traj.lat_rad[sl], traj.lon_rad[sl], traj.height_m[sl],
                                   traj.vel_ned_m_s[sl], traj.quat_bn[sl])
     drifts = {name: d for name, d in (("gyro_gm_rad_s", gdrift), ("accel_gm_m_s2", adrift))

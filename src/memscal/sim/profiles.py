@@ -16,6 +16,9 @@ Profiles and where their numbers come from:
   ``bmi088``, ``icm42688``, ``stim300``, ``xsens-mti``, ``consumer``): the same numbers the
   calibration prior takes for a log that names the part (data-sheet values read as 1-sigma;
   the in-run stability B as Gauss-Markov with sigma = B).
+- ``bias-only``: biases (20 deg/h, 2 mg), drift and noise, no scale or misalignment errors:
+  the unit that a bias + mounting model (``calibrate --estimate bias,mounting``) describes
+  exactly.
 - ``ideal``: no errors at all.
 The reference INS/GNSS (``REFERENCE``) is navigation grade, like the paper's BINS-500NS
 (dS <= 11 m per hour in inertial-satellite mode).
@@ -77,6 +80,12 @@ PROFILES: dict[str, UnitProfile] = {
         accel=SensorProfile(0.5 * MG, 3e-4, 40 * ARCSEC, 0.02 * MG, 600.0,
                             0.03 * M_S_SQRT_H),
         description="GKV-10 after bench calibration: ~0.4 deg/h residual drift (seed paper)"),
+    "bias-only": UnitProfile(
+        "bias-only", "MEMS with biases only (simulated)",
+        gyro=SensorProfile(20.0 * DEG_H, 0.0, 0.0, 0.02 * DEG_H, 600.0, 0.05 * DEG_SQRT_H),
+        accel=SensorProfile(2.0 * MG, 0.0, 0.0, 0.02 * MG, 600.0, 0.05 * M_S_SQRT_H),
+        description="biases, drift and noise, no scale or misalignment errors: the unit a "
+                    "bias + mounting model describes exactly"),
     "ideal": UnitProfile(
         "ideal", "ideal IMU",
         gyro=SensorProfile(0.0, 0.0, 0.0, 0.0, 300.0, 0.0),
