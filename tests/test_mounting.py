@@ -111,16 +111,18 @@ def test_bias_and_mounting_model(seed):
     assert res.report["quality"]["verdict"] == "pass", res.report["quality"]["reasons"]
 
 
-def test_undeclared_flip_fails_without_and_navigates_with_the_estimate(flipped, tmp_path):
+@pytest.mark.slow
+def test_undeclared_flip_fails_without_and_navigates_with_the_estimate(tmp_path):
     """The CLI on a flipped log: the default run fails and names the mounting; --estimate
     all writes the mounting into the coefficients file, and free-inertial navigation with
     that file (the document's mounting, not the log's) stays within what the calibrated
     unit does with the true mounting declared."""
     from memscal.io.writer import write_log
 
-    true_deg, sim = flipped
-    if true_deg != FLIPS[0]:
-        pytest.skip("one flip is enough for the command line")
+    true_deg = FLIPS[0]
+    sim = simulate_independent(IndependentConfig(
+        seed=11, driving_s=300.0, stationary_s=60.0, mounting_rpy_deg=true_deg,
+        declared_mounting_rpy_deg=(0.0, 0.0, 0.0)))
     path = tmp_path / "flip.mcap"
     write_log(path, sim.log)
     base = [sys.executable, "-m", "memscal", "calibrate", str(path), "--quiet"]

@@ -87,3 +87,24 @@ def test_noise_command_default_span_is_the_static_one(tmp_path):
     a, b = doc["span_s"]
     assert a < 2.0 and 290.0 < b < 299.0
     assert doc["gyro_arw_deg_sqrt_h"] == pytest.approx([0.05] * 3, rel=0.1)
+
+
+@pytest.mark.parametrize("seed", [1, pytest.param(2, marks=pytest.mark.slow)])
+def test_noise_from_the_residuals_without_a_standstill(seed):
+    """A drone-like log that never stands still and names no noise: the static search finds
+    nothing, the defaults (1e-4 rad/sqrt(s), 7x the true ARW) are moved by the variance-
+    component rounds of the IMU factors to within 30 % of the true gyro ARW, and the
+    coefficients' sigmas hold (>= 23/24 within 3 sigma, NEES below the 99.9 % point of
+    chi2(24), 51.2; with the defaults kept it was ~10, pessimistic)."""
+    from memscal.graph import SmootherConfig, calibrate
+    from memscal.graph.result import compare_with_truth
+
+    sim = simulate_independent(IndependentConfig(
+        seed=seed, trajectory="agile", driving_s=600.0, stationary_s=0.5,
+        gyro_noise_density=ARW, factory_noise=False, reference_imu=None))
+    res = calibrate(sim.log, SmootherConfig())
+    nm = res.report["noise_model"]
+    assert nm["source"] == "configuration defaults" and nm["from_residuals"]["adapted"]
+    assert abs(nm["gyro_noise_density_rad_sqrt_s"] / ARW - 1.0) < 0.3, nm
+    cmp = compare_with_truth(res, sim.truth)
+    assert cmp["within_3_sigma"] >= 23 and cmp["nees"] < 51.2, cmp["error_sigma"]

@@ -129,6 +129,10 @@ class SmootherConfig:
     # the fitted tau came out 20x short on 1-h drives (30-60 s for a 600 s drift), which
     # made the biases over-confident (NEES 50-90 of 24); see docs/smoother.md
     adapt_drift: bool = False
+    # the MEMS white noise densities (gyro, accelerometer) fitted the same way where neither
+    # the factory document nor a standstill of the log gave them (memscal.noise.auto found
+    # no static span): the configuration's defaults are guesses
+    adapt_noise: bool = True
     # white parts of the reference errors (rounding, interpolation, time tagging)
     reference_att_floor_rad: float = 1e-6
     reference_pos_floor_m: float = REF.POS_FLOOR_M

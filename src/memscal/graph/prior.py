@@ -74,6 +74,9 @@ class CalibrationPrior:
     #: sigma (rad) of the mounting's small rotation (memscal.mounting) when it is estimated:
     #: the prior covariance gains mount_sigma_rad^2 J J^T, J = rotation_columns()
     mount_sigma_rad: float = 0.0
+    #: (gyro, accel) white noise density from the configuration's defaults (no document
+    #: and no standstill of the log gave it)
+    noise_from_defaults: tuple[bool, bool] = (False, False)
 
     def covariance(self) -> np.ndarray:
         """(25, 25) prior covariance of C: the independent elements' sigmas, plus the
@@ -139,18 +142,18 @@ class CalibrationPrior:
 
         def noise(s: SensorCoefficients | None, default):
             if s is not None and s.noise_density is not None:
-                return float(np.max(s.noise_density))
-            return default
+                return float(np.max(s.noise_density)), False
+            return default, True
 
-        gn = noise(doc.gyro if doc else None, cfg.default_gyro_noise_rad_sqrt_s)
-        an = noise(doc.accel if doc else None, cfg.default_accel_noise_m_s_sqrt_s)
+        gn, gn_def = noise(doc.gyro if doc else None, cfg.default_gyro_noise_rad_sqrt_s)
+        an, an_def = noise(doc.accel if doc else None, cfg.default_accel_noise_m_s_sqrt_s)
         gm_sigma = np.concatenate([as_, gs]) * (1e-3 if drift_held else 1.0)
         from memscal.mounting import MOUNT_PRIOR_SIGMA_RAD
 
         mount = MOUNT_PRIOR_SIGMA_RAD if "mounting" in (cfg.estimate_groups or ()) else 0.0
         return cls(mean, sigma, gm_sigma, aa, ga, max(gn, 1e-8),
                    max(an, 1e-6), 1e-3, source, applied, [fx.C_NAMES[i] for i in held],
-                   (a_def, g_def), mount)
+                   (a_def, g_def), mount, (gn_def, an_def))
 
     def names(self) -> list[str]:
         return list(fx.C_NAMES)

@@ -86,7 +86,8 @@ class CalibrationResult:
             "noise_model": {**(getattr(smoother, "noise_report", None) or
                                {"source": "the prior", "identified": None}),
                             "gyro_noise_density_rad_sqrt_s": prior.gyro_noise,
-                            "accel_noise_density_m_s_sqrt_s": prior.accel_noise},
+                            "accel_noise_density_m_s_sqrt_s": prior.accel_noise,
+                            "from_residuals": getattr(smoother, "noise_model_fit", None)},
             "observability": {
                 "posterior_over_prior_sigma": dict(zip(fx.CAL_NAMES, ratio.tolist(),
                                                        strict=True)),

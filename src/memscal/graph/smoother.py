@@ -890,6 +890,51 @@ class Smoother:
                                   "model_change": moved, "moments_from": how})
         return moved
 
+    def _adapt_noise(self, graph, est, kinds, m: dict, draws, rnd: int, how: str) -> float:
+        """One EM round for the MEMS white noise densities that came from the defaults:
+        the IMU factors' covariance is, to first order, sigma_g^2 Q_g + sigma_a^2 Q_a + Q_int
+        (gtsam's preintegration propagates the noises linearly), and each variance component
+        moves to theta_j E[r^T S^-1 Q_j S^-1 r] / tr(S^-1 Q_j) summed over the factors
+        (Foerstner's variance-component estimate; E[r r^T] the residuals' plus the posterior
+        draws' spread, as for the reference families). Returns the largest relative change
+        of a density."""
+        pr = self.prior
+        idx = [i for i, kind in enumerate(kinds) if kind == "imu"]
+        if not idx:
+            return 0.0
+        shifted = [est.retract(d) for d in draws]
+        g = m["ref"].gravity_e
+        num, den = np.zeros(2), np.zeros(2)
+        for i in idx:
+            f = graph.at(i)
+            j = gtsam.Symbol(f.keys()[0]).index()
+            r0 = np.asarray(f.unwhitenedError(est))
+            second = np.outer(r0, r0)
+            for v in shifted:
+                dr = np.asarray(f.unwhitenedError(v)) - r0
+                second += np.outer(dr, dr) / len(shifted)
+            s_inv = np.linalg.inv(f.preintegratedMeasurements().preintMeasCov())
+            for c, (gn, an) in enumerate(((pr.gyro_noise, 1e-12), (1e-12, pr.accel_noise))):
+                q = fx.imu_factor(j, m["w_sub"][j], m["a_sub"][j], m["dt_sub"][j], g[j], gn,
+                                  an, 1e-12).preintegratedMeasurements().preintMeasCov()
+                sq = s_inv @ q
+                num[c] += float(np.sum((sq @ s_inv) * second))
+                den[c] += float(np.trace(sq))
+        moved = 0.0
+        fit = {}
+        for c, (attr, from_default) in enumerate((("gyro_noise", pr.noise_from_defaults[0]),
+                                                  ("accel_noise", pr.noise_from_defaults[1]))):
+            if not from_default or den[c] <= 0:
+                continue
+            old = getattr(pr, attr)
+            new = reference_fit.step(old, old * float(np.sqrt(max(num[c] / den[c], 1e-12))))
+            setattr(pr, attr, new)
+            fit[attr] = {"scale": float(num[c] / den[c]), "density": new}
+            moved = max(moved, abs(new - old) / max(new, old))
+        self.noise_rounds.append({"round": rnd + 1, "fits": fit, "model_change": moved,
+                                  "moments_from": how})
+        return moved
+
     def _contradicted(self, graph, est, kinds) -> str | None:
         """Why the data contradict the assumed reference error model (a reference family's
         chi2/dim outside memscal.quality's limits), or None."""
@@ -997,8 +1042,12 @@ class Smoother:
         adapt = bool(self._gauss_markov_reference() and self.cfg.adapt_reference_errors)
         # the drift model is fitted too where the prior's came from the defaults
         adapt_drift = bool(self.cfg.adapt_drift and any(self.prior.gm_from_defaults))
+        adapt_noise = bool(self.cfg.adapt_noise and any(self.prior.noise_from_defaults))
+        self.noise_rounds: list[dict] = []
+        noise_assumed = {"gyro_rad_sqrt_s": self.prior.gyro_noise,
+                         "accel_m_s_sqrt_s": self.prior.accel_noise}
         rng = np.random.default_rng(20261217)    # posterior draws: the same log, the same fit
-        rounds = max(0, self.cfg.adapt_rounds) if adapt or adapt_drift else 0
+        rounds = max(0, self.cfg.adapt_rounds) if adapt or adapt_drift or adapt_noise else 0
         why = None
         self.drift_rounds: list[dict] = []
         drift_assumed = self._drift_model()
@@ -1009,7 +1058,7 @@ class Smoother:
                 why = self._contradicted(graph, est, kinds)
                 if self.cfg.adapt_reference_errors == "auto" and why is None:
                     adapt = False
-            if rnd == rounds or not (adapt or adapt_drift):
+            if rnd == rounds or not (adapt or adapt_drift or adapt_noise):
                 break
             draws, how = reference_fit.draw_posterior(graph, est, cov_of, rng)
             moved = 0.0
@@ -1026,6 +1075,8 @@ class Smoother:
                 self.cfg = new_cfg
             if adapt_drift:
                 moved = max(moved, self._adapt_drift(lin, draws, rnd, how))
+            if adapt_noise:
+                moved = max(moved, self._adapt_noise(graph, est, kinds, m, draws, rnd, how))
             if moved < reference_fit.ADAPT_TOLERANCE:
                 break
         self.lever_arm = None
@@ -1044,6 +1095,10 @@ class Smoother:
                 self.sigma_before_holding = np.sqrt(np.diag(full))
                 est, cov_of, graph, kinds, m, lin, c_lin = self._relinearize(
                     est, lin, c_lin, sigma, history, rounds + 1)
+        self.noise_model_fit = {"adapted": adapt_noise, "assumed": noise_assumed,
+                                "used": {"gyro_rad_sqrt_s": self.prior.gyro_noise,
+                                         "accel_m_s_sqrt_s": self.prior.accel_noise},
+                                "rounds": self.noise_rounds}
         self.drift_model = {"adapted": adapt_drift, "assumed": drift_assumed,
                             "used": self._drift_model(), "rounds": self.drift_rounds}
         self.reference_model = {"assumed": assumed,
