@@ -31,9 +31,9 @@ the redundancy is close to one except for slow errors that the inertial data can
 from motion. The fit is iterated with the solve (``Smoother.finish``) until its scales and
 correlation times change by less than ``ADAPT_TOLERANCE``.
 
-Public names: ADAPT_TOLERANCE, MIN_KEYFRAMES, FAMILIES, FamilyFit, FamilyModel, family_model,
-fit_family, fit_all, fit_drift, draw_posterior, posterior_samples, reference_errors,
-to_config, model_of, changed, describe, step.
+Public names: ADAPT_TOLERANCE, ADAPT_ABOVE_CHI2_PER_DIM, MIN_KEYFRAMES, FAMILIES, FamilyFit,
+FamilyModel, family_model, fit_family, fit_all, fit_drift, draw_posterior, posterior_samples,
+reference_errors, to_config, model_of, changed, describe, step.
 """
 
 from __future__ import annotations
@@ -46,6 +46,13 @@ import numpy as np
 
 from memscal.graph import factors as fx
 
+#: "auto" adapts when a reference family's chi2/dim exceeds this (or is below memscal.quality's
+#: pessimistic limit). Under a true model a family sits at or below 1 (the states absorb part
+#: of it) and its chi2/dim scatters by sqrt(2/dim), 0.014 for an hour of 1-s keyframes; 1.2
+#: leaves room for the model's approximations. The verdict's warning stays at 1.5: a fit
+#: between the two is adapted, not distrusted (reference errors 2x their assumed sigma and
+#: tau gave 1.4 and NEES 42 unadapted).
+ADAPT_ABOVE_CHI2_PER_DIM = 1.2
 #: Relative change of every scale and tau below which the adaptation has converged.
 ADAPT_TOLERANCE = 0.15
 #: A family is adapted only with at least this many reference keyframes.

@@ -937,7 +937,8 @@ class Smoother:
 
     def _contradicted(self, graph, est, kinds) -> str | None:
         """Why the data contradict the assumed reference error model (a reference family's
-        chi2/dim outside memscal.quality's limits), or None."""
+        chi2/dim below memscal.quality's pessimistic limit or above
+        reference_fit.ADAPT_ABOVE_CHI2_PER_DIM), or None."""
         from memscal import quality
         from memscal.graph.result import _residuals
 
@@ -945,7 +946,7 @@ class Smoother:
             if name not in quality.REFERENCE_FAMILIES or r["dim"] < quality.MIN_DIM:
                 continue
             if not (quality.PESSIMISTIC_CHI2_PER_DIM <= r["chi2_per_dim"]
-                    <= quality.WARN_CHI2_PER_DIM):
+                    <= reference_fit.ADAPT_ABOVE_CHI2_PER_DIM):
                 return f"{name} chi2/dim {r['chi2_per_dim']:.2f} under the assumed model"
         return None
 

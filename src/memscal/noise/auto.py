@@ -12,7 +12,7 @@ a fifth of the span; otherwise the prior keeps its own.
 Both estimators call ``fill_missing_noise`` before building their prior, and report what it
 did (``report["noise_model"]``).
 
-Public names: MAX_SCAN_S, needs_noise, identify_noise, fill_missing_noise.
+Public names: MAX_SCAN_S, MAX_GM_TAU_FRACTION, needs_noise, identify_noise, fill_missing_noise.
 """
 
 from __future__ import annotations
@@ -27,6 +27,13 @@ from memscal.io.records import ImuSamples, LogMetadata, ReferenceNav
 #: source_kind of a prior document made here (a data-sheet profile or zero coefficients
 #: with the identified noise), which memscal.graph.prior.prior_document labels as such.
 IDENTIFIED_KIND = "identified-noise"
+#: A Gauss-Markov drift fitted to a static span is used only where its correlation time is
+#: at most this fraction of the span: the Allan deviation of such a drift peaks at 1.89 tau,
+#: and the peak must lie within half the longest averaging time (span / 9) for the fit to see
+#: it fall again. Beyond that the fit cannot tell a 13-s drift from a 600-s one (a 2-min
+#: standstill gave 13 s for a 600-s drift, and the 1-h calibration then took the drift to
+#: average out: the accelerometer's 1-g offset 6 sigma off, NEES 69).
+MAX_GM_TAU_FRACTION = 1.0 / (2.0 * 9.0 * 1.89)
 #: Data searched for a static span, s from the start (a file is read this far ahead).
 MAX_SCAN_S = 1800.0
 
@@ -71,7 +78,8 @@ def identify_noise(mems: ImuSamples, reference: ReferenceNav | None, rate_hz: fl
 
     def drift(sensor):
         gm = sensor.gauss_markov
-        if "fit" in " ".join(sensor.gauss_markov_from) and np.all(gm.tau_s <= span / 5.0):
+        if "fit" in " ".join(sensor.gauss_markov_from) and np.all(
+                gm.tau_s <= MAX_GM_TAU_FRACTION * span):
             return gm
         return None
 
