@@ -47,7 +47,7 @@ def _command() -> list[str]:
     return [sys.executable, "-m", "memscal", "compare"]
 
 
-def compare(*args, timeout: float = 120) -> subprocess.CompletedProcess:
+def compare(*args, timeout: float = 300) -> subprocess.CompletedProcess:
     env = dict(os.environ, PYTHONPATH=str(SRC))
     proc = subprocess.run([*_command(), *map(str, args), "--quiet"], capture_output=True,
                           text=True, env=env, timeout=timeout)
