@@ -55,7 +55,9 @@ def test_split_recovers_the_shared_rotation_exactly():
     assert np.allclose(lin @ c, exact, atol=1e-13)
 
 
-@pytest.fixture(scope="module", params=range(len(FLIPS)), ids=lambda i: f"flip{i}")
+@pytest.fixture(scope="module",
+                params=[0, *(pytest.param(i, marks=pytest.mark.slow) for i in (1, 2))],
+                ids=lambda i: f"flip{i}")
 def flipped(request):
     i = request.param
     sim = simulate_independent(IndependentConfig(
@@ -94,7 +96,7 @@ def test_mounting_is_recovered_within_its_sigmas(flipped):
     assert np.max(np.abs((kg - kg.T) + (ka - ka.T))) < 1e-12
 
 
-@pytest.mark.parametrize("seed", [2, 3])
+@pytest.mark.parametrize("seed", [2, pytest.param(3, marks=pytest.mark.slow)])
 def test_bias_and_mounting_model(seed):
     """--estimate bias,mounting,drift on a unit whose errors are biases only (the model a
     transfer alignment fits): biases and mounting within 3 sigma, the matrices exactly the
