@@ -44,6 +44,7 @@ def coarse_mounting(mems: ImuSamples, ref: ReferenceNav | None, meta: LogMetadat
     """{"rpy_rad", "c_mount" (MEMS -> reference body), "declared_rpy_rad", "change_deg",
     "intervals", "spread", "residual_fraction" {gyro, accel}} from the motion in the data;
     None where the log does not move in two directions (or is too short)."""
+    from memscal import mounting as mt
     from memscal.nav import transform
     from memscal.nav.epochs import outages
 
@@ -61,12 +62,12 @@ def coarse_mounting(mems: ImuSamples, ref: ReferenceNav | None, meta: LogMetadat
     state = interpolate_reference(ref, edges)
     c_nb = transform.quat_to_dcm(state["quat_bn"])                    # body -> NED
     rel = np.einsum("kji,kjl->kil", c_nb[:-1], c_nb[1:])             # C_k^T C_k+1
-    theta_ref = np.array([_log_rot(r) for r in rel])                 # body axes, rad
+    theta_ref = np.array([mt.rotation_error(np.eye(3), r) for r in rel])    # body axes
     dt = np.diff(edges)
     g_n = earth.gravity_ned(state["lat_rad"][:-1], state["height_m"][:-1])
     dv_n = np.diff(state["vel_ned_m_s"], axis=0) - g_n * dt[:, None]
     c_mid = np.einsum("kij,kjl->kil", c_nb[:-1],
-                      np.array([_exp_rot(0.5 * v) for v in theta_ref]))
+                      np.array([mt.exp_rotation(0.5 * v) for v in theta_ref]))
     dv_ref = np.einsum("kji,kj->ki", c_mid, dv_n)                      # body axes, m/s
     w = theta_ref / dt[:, None]                                        # moved to the sensor
     arm = np.asarray(meta.lever_arm_m, float)
@@ -92,23 +93,11 @@ def coarse_mounting(mems: ImuSamples, ref: ReferenceNav | None, meta: LogMetadat
         b, a = body - body.mean(axis=0), sensor - sensor.mean(axis=0)
         resid[name] = float(np.sqrt(np.sum((b - a @ c.T) ** 2) / max(np.sum(b * b), 1e-30)))
     c_dec = transform.euler_to_dcm(*meta.mounting_rpy_rad)
-    change = float(np.degrees(np.linalg.norm(_log_rot(c_dec.T @ c))))
+    change = float(np.degrees(np.linalg.norm(mt.rotation_error(c_dec, c))))
     return {"rpy_rad": np.asarray(transform.dcm_to_euler(c), float), "c_mount": c,
             "declared_rpy_rad": np.asarray(meta.mounting_rpy_rad, float),
             "change_deg": change, "intervals": int(ok.sum()), "spread": spread,
             "residual_fraction": resid}
-
-
-def _log_rot(r: np.ndarray) -> np.ndarray:
-    import gtsam
-
-    return np.asarray(gtsam.Rot3.Logmap(gtsam.Rot3(r)))
-
-
-def _exp_rot(v: np.ndarray) -> np.ndarray:
-    import gtsam
-
-    return gtsam.Rot3.Expmap(np.asarray(v, float)).matrix()
 
 
 def coarse_biases(mems: ImuSamples, ref: ReferenceNav | None, meta: LogMetadata
