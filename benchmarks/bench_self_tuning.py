@@ -89,6 +89,7 @@ def run_case(args: tuple) -> dict:
             "nees": cmp["nees"],
             "gyro_bias_error_rad_s": [cmp["error"][f"gyro.bias[{i}]"] for i in range(3)],
             "gyro_bias_sigma_rad_s": res.sigma[:3].tolist(),
+            "error_sigma": cmp["error_sigma"],
             "duration_s": float(sim.log.mems.time_s[-1] - sim.log.mems.time_s[0]),
             "verdict": res.report["quality"]["verdict"],
             "chi2_per_dim": res.report["quality"]["chi2_per_dim"],

@@ -39,6 +39,35 @@ def test_fit_recovers_white_and_gauss_markov_parts(c, tau, a):
         assert tau / 1.6 < fit.tau_s < tau * 1.6
 
 
+def test_a_slow_error_largest_mid_run_is_not_fitted_as_zero():
+    """A correlated error that a solve left largest in the middle of the run and near zero at
+    its ends (a half sine over an hour, plus white noise): a lag product C(l) drops the run's
+    ends and exceeds C(0) there; the variogram of differences does not, and the fit keeps a
+    correlated part of the right order (its variance 0.5 A^2 over the run)."""
+    rng = np.random.default_rng(3)
+    n = 3600
+    t = np.arange(n)
+    x = 3.0 * np.sin(np.pi * t / n)[:, None] + 0.1 * rng.normal(size=(n, 3))
+    fit = rf.fit_family("att", x, [(0, n)], 1.0)
+    assert fit.gm_var > 0.5
+    assert fit.white_var == pytest.approx(0.01, rel=0.3)
+
+
+def test_damping_and_convergence_of_the_adaptation():
+    """A fit of zero halves a scale instead of removing it; a part far below its family's
+    total does not hold the loop open, a tau change of a significant part does."""
+    assert rf.step(1.0, 0.0) == 0.5
+    assert rf.step(0.0, 0.3) == 0.3
+    assert rf.step(1.0, 5.0) == rf.MAX_STEP
+
+    def model(gm, white, tau):
+        return {f: {"gm_sigma_scale": gm, "white_sigma_scale": white, "tau_s": tau}
+                for f in rf.FAMILIES}
+
+    assert rf.changed(model(0.02, 1.0, 300.0), model(0.01, 1.0, 3000.0)) < 0.02
+    assert rf.changed(model(1.0, 1.0, 300.0), model(1.0, 1.0, 600.0)) == pytest.approx(0.5)
+
+
 def test_fit_needs_enough_keyframes():
     x = np.random.default_rng(1).normal(size=(rf.MIN_KEYFRAMES - 1, 3))
     assert rf.fit_family("vel", x, [(0, x.shape[0])], 1.0) is None

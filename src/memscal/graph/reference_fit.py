@@ -12,7 +12,7 @@ to the estimated reference errors e_k = reference - estimate at the keyframes, S
 reported (or default) covariance, normalized per axis so that c and a are squared scale
 factors of the reported sigmas. The pooled sample autocovariance C(l) of the normalized
 errors over lags l (within runs of consecutive reference keyframes; outages break them)
-gives the variogram D(l) = C(0) - C(l) = a + c (1 - exp(-l dt / tau)), fitted over a grid
+gives the variogram D(l) = a + c (1 - exp(-l dt / tau)), fitted over a grid
 of tau (a, c >= 0 by least squares with relative weights per tau).
 
 The smoother's factors take the fit in one of two forms (``to_config``):
@@ -81,19 +81,22 @@ class FamilyFit:
     tau_s: float
 
 
-def _autocovariance(n: np.ndarray, runs: list[tuple[int, int]]) -> tuple[np.ndarray, np.ndarray]:
-    """Pooled C(0) and C(l) for the lags that fit in the runs (rows of n, all axes)."""
+def _variogram(n: np.ndarray, runs: list[tuple[int, int]]) -> tuple[np.ndarray, np.ndarray]:
+    """Pooled variogram D(l) = E[(n_k+l - n_k)^2] / 2 for the lags that fit in the runs
+    (rows of n, all axes pooled), and those lags. Estimated from the differences, not as
+    C(0) - C(l): the two sample moments cover different samples (C(l) drops each run's last
+    l), and where a slow error is larger in a run's middle than at its ends their difference
+    went negative (a fit of zero for a reference five times worse than it reported)."""
     lags = _LAGS[_LAGS < max((b - a for a, b in runs), default=0) // 4]
-    c0 = float(np.mean(np.concatenate([n[a:b].ravel() ** 2 for a, b in runs])))
-    cl = np.empty(lags.size)
+    d = np.empty(lags.size)
     for i, lag in enumerate(lags):
         num, cnt = 0.0, 0
         for a, b in runs:
             if b - a > lag:
-                num += float(np.sum(n[a:b - lag] * n[a + lag:b]))
+                num += float(np.sum((n[a + lag:b] - n[a:b - lag]) ** 2))
                 cnt += (b - a - lag) * n.shape[1]
-        cl[i] = num / max(cnt, 1)
-    return np.concatenate([[c0], cl]), lags
+        d[i] = 0.5 * num / max(cnt, 1)
+    return d, lags
 
 
 def fit_family(family: str, normalized: np.ndarray, runs: list[tuple[int, int]],
@@ -103,16 +106,14 @@ def fit_family(family: str, normalized: np.ndarray, runs: list[tuple[int, int]],
     (the part of the errors the estimate absorbed); None with fewer than MIN_KEYFRAMES."""
     if sum(b - a for a, b in runs) < MIN_KEYFRAMES:
         return None
-    cov, lags = _autocovariance(normalized, runs)
+    d, lags = _variogram(normalized, runs)
     if draws:
-        cov = cov + np.mean([_autocovariance(d, runs)[0] for d in draws], axis=0)
+        d = d + np.mean([_variogram(x, runs)[0] for x in draws], axis=0)
     if lags.size < 3:
         return None
-    # the variogram D(l) = C(0) - C(l) = a + c (1 - exp(-l dt / tau)), fitted with relative
-    # weights: its short lags, which fix the white part and the innovation, are the precise
-    # ones (C(0) and C(1) share their sampling error, which the difference cancels)
-    d = cov[0] - cov[1:]
-    w = 1.0 / np.maximum(np.abs(d), 1e-6 * cov[0] + 1e-300)
+    # the variogram D(l) = a + c (1 - exp(-l dt / tau)), fitted with relative weights: its
+    # short lags, which fix the white part and the innovation, are the precise ones
+    w = 1.0 / np.maximum(d, 1e-9 * float(np.max(d)) + 1e-300)
     best = None
     for tau in _TAUS_DT * dt_s:
         g = 1.0 - np.exp(-lags * dt_s / tau)
@@ -357,8 +358,9 @@ MAX_STEP = 2.0
 
 
 def step(old: float, new: float) -> float:
-    """new, but at most MAX_STEP times or 1/MAX_STEP of old."""
-    if old <= 0.0 or new <= 0.0:
+    """new, but at most MAX_STEP times or 1/MAX_STEP of old (a fit of zero included: one
+    round's zero must not remove a component the next round's residuals would need)."""
+    if old <= 0.0:
         return new
     return float(np.clip(new, old / MAX_STEP, old * MAX_STEP))
 
@@ -375,14 +377,28 @@ def model_of(cfg) -> dict[str, dict]:
 
 
 def changed(old: dict[str, dict], new: dict[str, dict]) -> float:
-    """Largest relative change of a scale or tau between two models (model_of)."""
+    """Largest relative change between two models (model_of): of a family's scales, against
+    its total sigma scale sqrt(gm^2 + white^2) (a component that halves each round while far
+    below the other does not hold the loop open); of tau, where its Gauss-Markov part is
+    more than NEGLIGIBLE_PART of that total."""
     worst = 0.0
     for f in FAMILIES:
-        for key in ("gm_sigma_scale", "white_sigma_scale", "tau_s"):
-            a, b = old[f][key], new[f][key]
-            if max(a, b) > 0:
-                worst = max(worst, abs(a - b) / max(a, b))
+        o, n = old[f], new[f]
+        total = max(np.hypot(o["gm_sigma_scale"], o["white_sigma_scale"]),
+                    np.hypot(n["gm_sigma_scale"], n["white_sigma_scale"]))
+        if total <= 0.0:
+            continue
+        for key in ("gm_sigma_scale", "white_sigma_scale"):
+            worst = max(worst, abs(o[key] - n[key]) / total)
+        if max(o["gm_sigma_scale"], n["gm_sigma_scale"]) > NEGLIGIBLE_PART * total:
+            a, b = o["tau_s"], n["tau_s"]
+            worst = max(worst, abs(a - b) / max(a, b, 1e-300))
     return worst
+
+
+#: A Gauss-Markov part below this fraction of its family's total sigma scale: its tau does
+#: not count in the convergence test (``changed``).
+NEGLIGIBLE_PART = 0.1
 
 
 def describe(fits: dict[str, FamilyFit]) -> dict[str, dict]:

@@ -156,8 +156,13 @@ class CalibrationResult:
             "covariance_order": list(fx.CAL_NAMES),
         }
         report["diagnostics"] = _diagnostics(smoother, m, c, prior_mean, prior_sigma)
-        report["quality"] = assess(residuals, notes=report["timing"]["warnings"],
-                                   causes=_causes(report))
+        notes = list(report["timing"]["warnings"])
+        rm = report["reference_model"] or {}
+        if rm.get("adapted") and not rm.get("converged", True):
+            notes.append(f"the reference error model did not settle in {len(rm['rounds'])} "
+                         "adaptation rounds (report.reference_model.rounds): the data "
+                         "determine it weakly, and the sigmas depend on where it stopped")
+        report["quality"] = assess(residuals, notes=notes, causes=_causes(report))
         return cls(coeffs, c[:fx.CAL_DIM], cov[:fx.CAL_DIM, :fx.CAL_DIM],
                    prior_sigma[:fx.CAL_DIM], smoother.kf.time_s,
                    drift, smoother.partials, report)

@@ -1050,6 +1050,7 @@ class Smoother:
         rng = np.random.default_rng(20261217)    # posterior draws: the same log, the same fit
         rounds = max(0, self.cfg.adapt_rounds) if adapt or adapt_drift or adapt_noise else 0
         why = None
+        converged = True
         self.drift_rounds: list[dict] = []
         drift_assumed = self._drift_model()
         for rnd in range(rounds + 1):
@@ -1060,6 +1061,7 @@ class Smoother:
                 if self.cfg.adapt_reference_errors == "auto" and why is None:
                     adapt = False
             if rnd == rounds or not (adapt or adapt_drift or adapt_noise):
+                converged = rnd < rounds or rounds == 0
                 break
             draws, how = reference_fit.draw_posterior(graph, est, cov_of, rng)
             moved = 0.0
@@ -1105,6 +1107,7 @@ class Smoother:
         self.reference_model = {"assumed": assumed,
                                 "used": reference_fit.model_of(self.cfg),
                                 "adapted": adapt, "why": why,
+                                "converged": converged or not adapt,
                                 "rounds": self.reference_rounds}
         cov = cov_of(fx.C_KEY)
         rb_cov = cov_of(fx.RB_KEY) if est.exists(fx.RB_KEY) else None
