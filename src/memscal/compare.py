@@ -45,6 +45,7 @@ from memscal.coefficients import CoefficientSet, SensorCoefficients, load_coeffi
 from memscal.errors import MemscalError
 from memscal.jsonfile import read_text, to_json_types, write_text_atomic
 from memscal.quality import summary_lines
+from memscal.units import DEG_H, MG
 
 SCHEMA_NAME = "memscal.compare"
 SCHEMA_VERSION = 1
@@ -57,8 +58,6 @@ COEFFICIENT_NAMES: tuple[str, ...] = tuple(
     + [f"gyro.matrix[{i}][{j}]" for i in range(3) for j in range(3)]
     + [f"accel.matrix[{i}][{j}]" for i in range(3) for j in range(3)])
 
-_DEG_H = math.pi / 180.0 / 3600.0
-_MG = 9.80665e-3
 
 
 @dataclass(frozen=True)
@@ -73,8 +72,8 @@ class _Group:
 
 #: The four coefficient groups.
 GROUPS: tuple[_Group, ...] = (
-    _Group("gyro_bias", "gyro bias", slice(0, 3), "rad/s", "deg/h", _DEG_H),
-    _Group("accel_bias", "accel bias", slice(3, 6), "m/s^2", "mg", _MG),
+    _Group("gyro_bias", "gyro bias", slice(0, 3), "rad/s", "deg/h", DEG_H),
+    _Group("accel_bias", "accel bias", slice(3, 6), "m/s^2", "mg", MG),
     _Group("gyro_matrix", "Kg (gyro scale / misalignment)", slice(6, 15), "1", "ppm", 1e-6),
     _Group("accel_matrix", "Ka (accel scale / misalignment)", slice(15, 24), "1", "ppm", 1e-6),
 )
@@ -836,7 +835,7 @@ def format_table(doc: dict[str, Any]) -> str:
     for k, d in fi["sets"].items():
         drift = d["equivalent_gyro_drift_rad_s"]
         out.append(f"  {k:<10} {_fmt(d['final_ds_m'], 1e3, '.3f'):>13} "
-                   f"{_fmt(d['max_ds_m'], 1e3, '.3f'):>11} {_fmt(drift, _DEG_H, '.4f'):>20} "
+                   f"{_fmt(d['max_ds_m'], 1e3, '.3f'):>11} {_fmt(drift, DEG_H, '.4f'):>20} "
                    f"{_fmt(d['as_logged_over_this_max_ds'], 1, '.1f'):>17}")
     rt = doc["run_times_s"]
     out.append("")

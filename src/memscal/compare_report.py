@@ -31,8 +31,7 @@ import numpy as np
 
 from memscal.compare import COEFFICIENT_NAMES, GROUPS, display_name, group_of
 from memscal.jsonfile import to_json_types, write_text_atomic
-
-_DEG_H = math.pi / 180.0 / 3600.0
+from memscal.units import DEG_H
 
 #: Coefficients drawn by plot_estimates: the biases, the yaw-rate column of Kg (observable
 #: on a car drive) and the diagonal of Ka.
@@ -310,7 +309,7 @@ def _ds_table(doc) -> str:
     for k, d in doc["free_inertial"]["sets"].items():
         body.append([html.escape(_LABELS.get(k, k)), html.escape(d["description"]),
                      _f(d["final_ds_m"], 1e3, ".3f"), _f(d["max_ds_m"], 1e3, ".3f"),
-                     _f(d["equivalent_gyro_drift_rad_s"], _DEG_H, ".4f"),
+                     _f(d["equivalent_gyro_drift_rad_s"], DEG_H, ".4f"),
                      _f(d["as_logged_over_this_max_ds"], 1, ".1f")])
     return _table(["set", "coefficients applied", "final dS [km]", "max dS [km]",
                    "equivalent gyro drift [deg/h]", "as logged / this (max dS)"], body)

@@ -23,13 +23,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import time
 from pathlib import Path
 
 from memscal.coefficients import save_coefficients
 from memscal.progress import Progress
 from memscal.sim.drive import SimConfig, simulate
+from memscal.units import DEG_H
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -65,7 +65,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"2. simulated a {args.duration / 60:.0f}-min {args.profile} drive of unit "
               f"{serial}: {log_path} ({log_path.stat().st_size / 1e6:.1f} MB), {truth_path}")
 
-        deg_h = math.pi / 180 / 3600
         with Client([svc.endpoint], timeout_s=120) as laptop:
             t1 = time.perf_counter()
             job = laptop.submit(log_path, serial, progress=Progress("upload"))
@@ -83,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"4. job done in {final['finished_s'] - final['started_s']:.1f} s; "
                   f"{len(partials)} partial estimates published while streaming, the last "
                   f"at t = {last['time_s']:.0f} s: gyro bias z "
-                  f"{last['calibration'][2] / deg_h:+.4f} ± {last['sigma'][2] / deg_h:.4f} deg/h")
+                  f"{last['calibration'][2] / DEG_H:+.4f} ± {last['sigma'][2] / DEG_H:.4f} deg/h")
 
             with Client([svc.endpoint]) as onboard:
                 latest = onboard.latest(serial)
@@ -94,8 +93,8 @@ def main(argv: list[str] | None = None) -> int:
             g, s = coeffs["gyro"]["bias"], coeffs["gyro"]["bias_sigma"]
             print("   gyro bias, deg/h   estimate            truth")
             for i in range(3):
-                print(f"     {'xyz'[i]}              {g[i] / deg_h:+.4f} ± {s[i] / deg_h:.4f}"
-                      f"   {sim.truth.gyro.bias[i] / deg_h:+.4f}")
+                print(f"     {'xyz'[i]}              {g[i] / DEG_H:+.4f} ± {s[i] / DEG_H:.4f}"
+                      f"   {sim.truth.gyro.bias[i] / DEG_H:+.4f}")
 
             cmp_job = laptop.submit_stored(sha, serial, {"truth": sim.truth.to_json()},
                                            kind="compare", instance=job["instance"])

@@ -26,20 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from memscal.coefficients import CoefficientSet, GaussMarkov, SensorCoefficients
-
-#: 1 deg/h in rad/s.
-DEG_H = np.pi / 180.0 / 3600.0
-#: 1 deg/s in rad/s.
-DEG_S = np.pi / 180.0
-#: 1 deg/sqrt(h) in rad/sqrt(s).
-DEG_SQRT_H = np.pi / 180.0 / 60.0
-#: 1 mg and 1 ug in m/s^2 (standard gravity).
-MG = 9.80665e-3
-UG = 9.80665e-6
-#: 1 m/s/sqrt(h) in m/s/sqrt(s).
-M_S_SQRT_H = 1.0 / 60.0
-#: 1 arcsecond in rad.
-ARCSEC = np.pi / 180.0 / 3600.0
+from memscal.units import ARCSEC, DEG_H, DEG_S, DEG_SQRT_H, M_S_SQRT_H, MG, UG  # noqa: F401
 
 
 @dataclass(frozen=True)

@@ -14,12 +14,7 @@ Public names: the constants below.
 
 from __future__ import annotations
 
-import math
-
-_DEG_H = math.pi / 180.0 / 3600.0          # rad/s per deg/h
-_DEG_SQRT_H = math.pi / 180.0 / 60.0       # rad/sqrt(s) per deg/sqrt(h)
-_MG = 9.80665e-3                           # m/s^2 per mg
-_M_S_SQRT_H = 1.0 / 60.0                   # m/s/sqrt(s) per m/s/sqrt(h)
+from memscal.units import DEG_H, DEG_SQRT_H, M_S_SQRT_H, MG
 
 POS_TAU_S = 300.0
 VEL_TAU_S = 60.0
@@ -29,10 +24,10 @@ VEL_SIGMA_M_S = (0.01, 0.01, 0.02)
 ATT_SIGMA_RAD = (1e-4, 1e-4, 3e-4)
 POS_FLOOR_M = 5e-3
 VEL_FLOOR_M_S = 1e-4
-GYRO_ARW_RAD_SQRT_S = 0.002 * _DEG_SQRT_H
-ACCEL_VRW_M_S_SQRT_S = 0.005 * _M_S_SQRT_H
-GYRO_BIAS_SIGMA_RAD_S = 0.01 * _DEG_H
-ACCEL_BIAS_SIGMA_M_S2 = 0.02 * _MG
+GYRO_ARW_RAD_SQRT_S = 0.002 * DEG_SQRT_H
+ACCEL_VRW_M_S_SQRT_S = 0.005 * M_S_SQRT_H
+GYRO_BIAS_SIGMA_RAD_S = 0.01 * DEG_H
+ACCEL_BIAS_SIGMA_M_S2 = 0.02 * MG
 #: Prior sigma of the MEMS-to-reference time offset residual (on top of the declared
 #: ``mems_time_offset_s``), s: host-stamped logs lag by up to tens of ms.
 MEMS_TIME_OFFSET_SIGMA_S = 0.01

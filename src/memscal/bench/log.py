@@ -28,6 +28,7 @@ from memscal.errors import LogFormatError, MemscalError
 from memscal.io import schemas as S
 from memscal.io.cdr import CdrError, decode_batch, encode_batch
 from memscal.io.reader import MCAP_MAGIC
+from memscal.units import DEG_S, G0
 
 BENCH_FORMAT = "memscal.bench/1"
 METADATA_RECORD = "memscal.bench"
@@ -172,8 +173,8 @@ def read_bench_log(path: str | os.PathLike) -> tuple[BenchSession, list[Segment]
     return session, segments
 
 
-_GYRO_UNITS = {"deg/s": np.pi / 180.0, "rad/s": 1.0}
-_ACCEL_UNITS = {"m/s^2": 1.0, "m/s2": 1.0, "g": 9.80665}
+_GYRO_UNITS = {"deg/s": DEG_S, "rad/s": 1.0}
+_ACCEL_UNITS = {"m/s^2": 1.0, "m/s2": 1.0, "g": G0}
 _GYRO_COLS = (("gyr_x", "gyr_y", "gyr_z"), ("gyro_x", "gyro_y", "gyro_z"))
 _ACCEL_COLS = (("acc_x", "acc_y", "acc_z"), ("accel_x", "accel_y", "accel_z"))
 

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from memscal.errors import MemscalError
+from memscal.units import DEG_H, MG
 
 _TABLE_HELP = (
     "the bench's 1-sigma errors, used by --method filter: --table-rate-rel (relative rate "
@@ -188,10 +189,9 @@ def run(args) -> int:
     print(json.dumps(to_json_types({
         "out": args.out, "method": args.method, "segments": len(segments),
         "table_errors": table.to_json() if args.method == "filter" else None,
-        "gyro_bias_deg_h": np.rad2deg(g.bias) * 3600.0,
-        "gyro_bias_sigma_deg_h": np.rad2deg(g.bias_sigma) * 3600.0,
+        "gyro_bias_deg_h": g.bias / DEG_H, "gyro_bias_sigma_deg_h": g.bias_sigma / DEG_H,
         "gyro_scale_ppm": np.diag(g.matrix) * 1e6,
-        "accel_bias_mg": a.bias / 9.80665e-3, "accel_bias_sigma_mg": a.bias_sigma / 9.80665e-3,
+        "accel_bias_mg": a.bias / MG, "accel_bias_sigma_mg": a.bias_sigma / MG,
         "accel_scale_ppm": np.diag(a.matrix) * 1e6,
         "max_abs_norm_error_m_s2": sm["max_abs_norm_error_m_s2"],
         "max_abs_angle_error_deg": sm["max_abs_angle_error_deg"],

@@ -124,14 +124,14 @@ def run(args) -> int:
 
 def _print_summary(result, truth, elapsed, args) -> None:
     from memscal.graph import factors as fx
+    from memscal.units import DEG_H, MG
 
-    deg_h = np.pi / 180.0 / 3600.0
     c, s = result.calibration, result.sigma
     print(f"calibrated {args.log} in {elapsed:.1f} s -> {args.out}")
-    print(f"gyro bias, deg/h:   {np.array2string(c[fx.SL_BG] / deg_h, precision=4)}"
-          f" +- {np.array2string(s[fx.SL_BG] / deg_h, precision=4)}")
-    print(f"accel bias, mg:     {np.array2string(c[fx.SL_BA] / 9.80665e-3, precision=4)}"
-          f" +- {np.array2string(s[fx.SL_BA] / 9.80665e-3, precision=4)}")
+    print(f"gyro bias, deg/h:   {np.array2string(c[fx.SL_BG] / DEG_H, precision=4)}"
+          f" +- {np.array2string(s[fx.SL_BG] / DEG_H, precision=4)}")
+    print(f"accel bias, mg:     {np.array2string(c[fx.SL_BA] / MG, precision=4)}"
+          f" +- {np.array2string(s[fx.SL_BA] / MG, precision=4)}")
     print("gyro matrix, ppm / urad (diagonal scale, off-diagonal misalignment):")
     print(np.array2string(c[fx.SL_KG].reshape(3, 3) * 1e6, precision=1))
     print("accel matrix, ppm / urad:")

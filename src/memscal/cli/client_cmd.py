@@ -149,12 +149,13 @@ def follow(client, job_id: str, quiet: bool) -> dict:
 
 def print_coefficients(doc: dict) -> None:
     """Biases of a coefficients document in deg/h and mg, with 1-sigma."""
-    deg_h = 3.141592653589793 / 180 / 3600
+    from memscal.units import DEG_H, MG
+
     g, a = doc["gyro"], doc["accel"]
     gs, as_ = g.get("bias_sigma") or [0.0] * 3, a.get("bias_sigma") or [0.0] * 3
-    print("gyro bias, deg/h:  " + "  ".join(f"{b / deg_h:+.4f}±{s / deg_h:.4f}"
+    print("gyro bias, deg/h:  " + "  ".join(f"{b / DEG_H:+.4f}±{s / DEG_H:.4f}"
                                             for b, s in zip(g["bias"], gs, strict=True)))
-    print("accel bias, mg:    " + "  ".join(f"{b / 9.80665e-3:+.4f}±{s / 9.80665e-3:.4f}"
+    print("accel bias, mg:    " + "  ".join(f"{b / MG:+.4f}±{s / MG:.4f}"
                                             for b, s in zip(a["bias"], as_, strict=True)))
     quality = (doc.get("report") or {}).get("quality")
     if quality:

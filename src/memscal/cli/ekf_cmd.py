@@ -11,9 +11,7 @@ import numpy as np
 from memscal.cli.fit_lines import fit_lines
 from memscal.coefficients import load_coefficients, save_coefficients
 from memscal.errors import MemscalError
-
-_DEG_H = np.pi / 180.0 / 3600.0
-_MG = 9.80665e-3
+from memscal.units import DEG_H, MG
 
 
 def register(sub) -> None:
@@ -101,10 +99,10 @@ def run(args) -> int:
         "gating": {k: {"accepted": v["accepted"], "rejected": v["rejected"],
                        "first_rejections_s": v["first_rejections_s"]}
                    for k, v in ek["gating"].items() if v["used"]},
-        "gyro_bias_deg_h": (c.gyro.bias / _DEG_H).tolist(),
-        "gyro_bias_sigma_deg_h": (c.gyro.bias_sigma / _DEG_H).tolist(),
-        "accel_bias_mg": (c.accel.bias / _MG).tolist(),
-        "accel_bias_sigma_mg": (c.accel.bias_sigma / _MG).tolist(),
+        "gyro_bias_deg_h": (c.gyro.bias / DEG_H).tolist(),
+        "gyro_bias_sigma_deg_h": (c.gyro.bias_sigma / DEG_H).tolist(),
+        "accel_bias_mg": (c.accel.bias / MG).tolist(),
+        "accel_bias_sigma_mg": (c.accel.bias_sigma / MG).tolist(),
         "quality": result.report["quality"],
     }
     if args.json:
@@ -119,10 +117,10 @@ def run(args) -> int:
         vals = "  ".join(f"{fmt.format(a)} ± {b:.4f}" for a, b in zip(v, s, strict=True))
         print(f"  {label:<18} {vals}  {unit}")
 
-    row("gyro bias", c.gyro.bias / _DEG_H, c.gyro.bias_sigma / _DEG_H, "deg/h")
+    row("gyro bias", c.gyro.bias / DEG_H, c.gyro.bias_sigma / DEG_H, "deg/h")
     row("gyro scale", np.diag(c.gyro.matrix) * 1e6, np.diag(c.gyro.matrix_sigma) * 1e6, "ppm",
         "{:+9.1f}")
-    row("accel bias", c.accel.bias / _MG, c.accel.bias_sigma / _MG, "mg")
+    row("accel bias", c.accel.bias / MG, c.accel.bias_sigma / MG, "mg")
     row("accel scale", np.diag(c.accel.matrix) * 1e6, np.diag(c.accel.matrix_sigma) * 1e6,
         "ppm", "{:+9.1f}")
     print("gating (accepted / rejected scalars):")

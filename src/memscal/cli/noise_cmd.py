@@ -4,12 +4,7 @@ from __future__ import annotations
 
 import json
 
-import numpy as np
-
-_DEG_H = np.pi / 180.0 / 3600.0
-_DEG_SQRT_H = np.pi / 180.0 / 60.0
-_MG = 9.80665e-3
-_M_S_SQRT_H = 1.0 / 60.0
+from memscal.units import DEG_H, DEG_SQRT_H, M_S_SQRT_H, MG
 
 
 def register(sub) -> None:
@@ -70,11 +65,11 @@ def run(args) -> int:
     summary = {
         "data": record.origin, "span_s": [record.start_s, record.end_s],
         "duration_s": record.duration_s, "out": args.out, "plot": args.plot,
-        "gyro_arw_deg_sqrt_h": (g.noise_density / _DEG_SQRT_H).tolist(),
-        "gyro_bias_instability_deg_h": [f.bias_instability / _DEG_H for f in g.fits],
-        "gyro_rrw_deg_h_sqrt_h": [f.rate_random_walk / _DEG_H * 60.0 for f in g.fits],
-        "accel_vrw_m_s_sqrt_h": (a.noise_density / _M_S_SQRT_H).tolist(),
-        "accel_bias_instability_mg": [f.bias_instability / _MG for f in a.fits],
+        "gyro_arw_deg_sqrt_h": (g.noise_density / DEG_SQRT_H).tolist(),
+        "gyro_bias_instability_deg_h": [f.bias_instability / DEG_H for f in g.fits],
+        "gyro_rrw_deg_h_sqrt_h": [f.rate_random_walk / DEG_H * 60.0 for f in g.fits],
+        "accel_vrw_m_s_sqrt_h": (a.noise_density / M_S_SQRT_H).tolist(),
+        "accel_bias_instability_mg": [f.bias_instability / MG for f in a.fits],
     }
     if args.json:
         print(json.dumps(summary, indent=2))
@@ -88,17 +83,17 @@ def run(args) -> int:
         print(f"  {label:<30} {cells}  {unit}")
 
     print(f"  {'':<30} {'x':>11}  {'y':>11}  {'z':>11}")
-    row("gyro angle random walk", g.noise_density / _DEG_SQRT_H, "deg/sqrt(h)")
-    row("gyro bias instability", [f.bias_instability / _DEG_H for f in g.fits], "deg/h",
+    row("gyro angle random walk", g.noise_density / DEG_SQRT_H, "deg/sqrt(h)")
+    row("gyro bias instability", [f.bias_instability / DEG_H for f in g.fits], "deg/h",
         [f.bias_instability_is_bound for f in g.fits])
-    row("gyro rate random walk", [f.rate_random_walk / _DEG_H * 60.0 for f in g.fits],
+    row("gyro rate random walk", [f.rate_random_walk / DEG_H * 60.0 for f in g.fits],
         "deg/h/sqrt(h)")
-    row("gyro drift sigma (GM)", g.gauss_markov.sigma / _DEG_H, "deg/h")
+    row("gyro drift sigma (GM)", g.gauss_markov.sigma / DEG_H, "deg/h")
     row("gyro drift tau (GM)", g.gauss_markov.tau_s, "s")
-    row("accel velocity random walk", a.noise_density / _M_S_SQRT_H, "m/s/sqrt(h)")
-    row("accel bias instability", [f.bias_instability / _MG for f in a.fits], "mg",
+    row("accel velocity random walk", a.noise_density / M_S_SQRT_H, "m/s/sqrt(h)")
+    row("accel bias instability", [f.bias_instability / MG for f in a.fits], "mg",
         [f.bias_instability_is_bound for f in a.fits])
-    row("accel drift sigma (GM)", a.gauss_markov.sigma / _MG, "mg")
+    row("accel drift sigma (GM)", a.gauss_markov.sigma / MG, "mg")
     row("accel drift tau (GM)", a.gauss_markov.tau_s, "s")
     print("  drift models from: gyro " + ", ".join(g.gauss_markov_from) + "; accel "
           + ", ".join(a.gauss_markov_from) + "  (<: upper bound, the curve still falls)")

@@ -51,14 +51,10 @@ from memscal.nav.epochs import outages, select_epochs
 from memscal.nav.interpolate import interpolate_reference
 from memscal.noise.auto import fill_missing_noise, identify_noise, needs_noise
 from memscal.quality import assess, clock_warnings
+from memscal.units import DEG_H, DEG_SQRT_H, M_S_SQRT_H, MG
 
 from . import model as M
 from .result import OBS_TYPES, EkfHistory, EkfResult
-
-_DEG_H = np.pi / 180.0 / 3600.0
-_DEG_SQRT_H = np.pi / 180.0 / 60.0
-_MG = 9.80665e-3
-_M_S_SQRT_H = 1.0 / 60.0
 
 
 @dataclass
@@ -112,11 +108,11 @@ class EkfConfig:
     default_gyro_matrix_sigma: float = UNKNOWN.gyro.scale_sigma
     default_accel_bias_sigma_m_s2: float = UNKNOWN.accel.bias_sigma
     default_accel_matrix_sigma: float = UNKNOWN.accel.scale_sigma
-    default_gyro_gm_sigma_rad_s: float = 0.1 * _DEG_H
-    default_accel_gm_sigma_m_s2: float = 0.05 * _MG
+    default_gyro_gm_sigma_rad_s: float = 0.1 * DEG_H
+    default_accel_gm_sigma_m_s2: float = 0.05 * MG
     default_gm_tau_s: float = 600.0
-    default_gyro_arw: float = 0.1 * _DEG_SQRT_H
-    default_accel_vrw: float = 0.05 * _M_S_SQRT_H
+    default_gyro_arw: float = 0.1 * DEG_SQRT_H
+    default_accel_vrw: float = 0.05 * M_S_SQRT_H
     # IMU stamps regularized against the sample counter (memscal.io.timing)
     regularize_stamps: bool = True
     # white-noise densities the prior lacks identified from a static span of the log

@@ -15,9 +15,7 @@ from memscal.coefficients import CoefficientSet
 from memscal.graph import factors as fx
 from memscal.io.records import CalibrationLog
 from memscal.nav.free_inertial import free_inertial
-
-_DEG_H = np.pi / 180.0 / 3600.0
-_MG = 9.80665e-3
+from memscal.units import DEG_H, MG
 
 
 def _truth_vector(truth: CoefficientSet) -> np.ndarray:
@@ -40,8 +38,8 @@ def plot_calibration(result, log: CalibrationLog, out: str | os.PathLike,
     s = np.array([p.sigma for p in result.partials])
     tv = None if truth is None else _truth_vector(truth)
     for col, (sl, scale, unit, title) in enumerate([
-            (fx.SL_BG, _DEG_H, "deg/h", "gyro bias while streaming (iSAM2)"),
-            (fx.SL_BA, _MG, "mg", "accelerometer bias while streaming (iSAM2)")]):
+            (fx.SL_BG, DEG_H, "deg/h", "gyro bias while streaming (iSAM2)"),
+            (fx.SL_BA, MG, "mg", "accelerometer bias while streaming (iSAM2)")]):
         a = ax[0, col]
         for i, j in enumerate(range(sl.start, sl.stop)):
             color = f"C{i}"
@@ -70,8 +68,8 @@ def plot_calibration(result, log: CalibrationLog, out: str | os.PathLike,
     # drift series
     tk = 0.5 * (result.keyframe_time_s[1:] + result.keyframe_time_s[:-1])
     for col, (sl, scale, unit, title) in enumerate([
-            (slice(3, 6), _DEG_H, "deg/h", "smoothed gyro Gauss-Markov drift"),
-            (slice(0, 3), _MG, "mg", "smoothed accelerometer Gauss-Markov drift")]):
+            (slice(3, 6), DEG_H, "deg/h", "smoothed gyro Gauss-Markov drift"),
+            (slice(0, 3), MG, "mg", "smoothed accelerometer Gauss-Markov drift")]):
         a = ax[1, col]
         for i, j in enumerate(range(sl.start, sl.stop)):
             a.plot(tk / 60, result.drift[:, j] / scale, lw=0.8, label="xyz"[i])

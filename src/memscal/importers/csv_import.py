@@ -19,7 +19,6 @@ MEMS_FIELDS, REFERENCE_FIELDS
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,17 +28,16 @@ from memscal.importers.text import read_table, write_table
 from memscal.io.records import CalibrationLog, ImuSamples, ReferenceNav
 from memscal.nav.transform import euler_to_quat, quat_to_euler
 from memscal.protocols.base import parse_axes
+from memscal.units import DEG, G0
 
-G0 = 9.80665
-_DEG = math.pi / 180.0
 MEMS_FIELDS = ("time", "gx", "gy", "gz", "ax", "ay", "az")
 MEMS_OPTIONAL = ("temperature", "counter")
 REFERENCE_FIELDS = ("time", "lat", "lon", "height", "vn", "ve", "vd", "roll", "pitch", "yaw")
 TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
-GYRO_UNITS = {"rad/s": (1.0, True), "deg/s": (_DEG, True), "rad": (1.0, False),
-              "deg": (_DEG, False)}
+GYRO_UNITS = {"rad/s": (1.0, True), "deg/s": (DEG, True), "rad": (1.0, False),
+              "deg": (DEG, False)}
 ACCEL_UNITS = {"m/s2": (1.0, True), "g": (G0, True), "m/s": (1.0, False)}
-ANGLE_UNITS = {"rad": 1.0, "deg": _DEG}
+ANGLE_UNITS = {"rad": 1.0, "deg": DEG}
 
 
 @dataclass
@@ -136,7 +134,7 @@ def export_csv(log: CalibrationLog, mems_path, reference_path) -> None:
     write_table(mems_path, [m.time_s, *m.dtheta_rad.T, *m.dvel_m_s.T],
                 header=",".join(MEMS_FIELDS), sep=",")
     r = log.reference
-    rpy = quat_to_euler(r.quat_bn) / _DEG
-    write_table(reference_path, [r.time_s, r.lat_rad / _DEG, r.lon_rad / _DEG, r.height_m,
+    rpy = quat_to_euler(r.quat_bn) / DEG
+    write_table(reference_path, [r.time_s, r.lat_rad / DEG, r.lon_rad / DEG, r.height_m,
                                  *r.vel_ned_m_s.T, *rpy.T],
                 header=",".join(REFERENCE_FIELDS), sep=",")

@@ -19,7 +19,6 @@ Times are GPS seconds of week as in the files (metadata ``time_base`` "gps", the
 
 from __future__ import annotations
 
-import math
 import os
 
 import numpy as np
@@ -28,8 +27,7 @@ from memscal.errors import MemscalError
 from memscal.importers.text import read_table, write_table
 from memscal.io.records import CalibrationLog, GnssFixes, ImuSamples, ReferenceNav
 from memscal.nav.transform import euler_to_quat, quat_to_euler
-
-_DEG = math.pi / 180.0
+from memscal.units import DEG
 
 
 def read_imu(path: str | os.PathLike, columns: int | None = None) -> ImuSamples:
@@ -60,15 +58,15 @@ def read_nav(path: str | os.PathLike) -> tuple[ReferenceNav, int]:
     if weeks.size > 1:
         raise MemscalError(f"{path}: the GPS week changes inside the file ({weeks[:3]}); "
                            "split the file at the week rollover")
-    quat = euler_to_quat(a[:, 8] * _DEG, a[:, 9] * _DEG, a[:, 10] * _DEG)
-    return ReferenceNav(a[:, 1], a[:, 2] * _DEG, a[:, 3] * _DEG, a[:, 4], a[:, 5:8],
+    quat = euler_to_quat(a[:, 8] * DEG, a[:, 9] * DEG, a[:, 10] * DEG)
+    return ReferenceNav(a[:, 1], a[:, 2] * DEG, a[:, 3] * DEG, a[:, 4], a[:, 5:8],
                         quat), int(weeks[0])
 
 
 def read_gnss(path: str | os.PathLike) -> GnssFixes:
     """i2Nav GNSS position file (7 columns) -> GnssFixes (sigma up taken as sigma down)."""
     _, a = read_table(path, 7, 7, what="i2Nav GNSS (7 columns)")
-    return GnssFixes(a[:, 0], a[:, 1] * _DEG, a[:, 2] * _DEG, a[:, 3], a[:, 4:7])
+    return GnssFixes(a[:, 0], a[:, 1] * DEG, a[:, 2] * DEG, a[:, 3], a[:, 4:7])
 
 
 def export_i2nav(log: CalibrationLog, imu_path, nav_path, gnss_path=None,
@@ -81,11 +79,11 @@ def export_i2nav(log: CalibrationLog, imu_path, nav_path, gnss_path=None,
     else:
         write_table(imu_path, imu)
     r = log.reference
-    rpy = quat_to_euler(r.quat_bn) / _DEG
-    write_table(nav_path, [np.full(len(r), float(gps_week)), r.time_s, r.lat_rad / _DEG,
-                           r.lon_rad / _DEG, r.height_m, *r.vel_ned_m_s.T, *rpy.T])
+    rpy = quat_to_euler(r.quat_bn) / DEG
+    write_table(nav_path, [np.full(len(r), float(gps_week)), r.time_s, r.lat_rad / DEG,
+                           r.lon_rad / DEG, r.height_m, *r.vel_ned_m_s.T, *rpy.T])
     if gnss_path is not None and log.gnss is not None:
         g = log.gnss
         sigma = g.pos_sigma_m if g.pos_sigma_m is not None else np.zeros((len(g), 3))
-        write_table(gnss_path, [g.time_s, g.lat_rad / _DEG, g.lon_rad / _DEG, g.height_m,
+        write_table(gnss_path, [g.time_s, g.lat_rad / DEG, g.lon_rad / DEG, g.height_m,
                                 *sigma.T])

@@ -47,11 +47,11 @@ from memscal.importers.ros2_msgs import (
 from memscal.io.records import CalibrationLog, GnssFixes, ImuSamples, ReferenceNav
 from memscal.nav import earth
 from memscal.nav.transform import quat_rotate
+from memscal.units import DEG
 
 IMU_TYPE = "sensor_msgs/msg/Imu"
 FIX_TYPE = "sensor_msgs/msg/NavSatFix"
 ODOM_TYPE = "nav_msgs/msg/Odometry"
-_DEG = np.pi / 180.0
 
 
 @dataclass
@@ -275,7 +275,7 @@ def import_ros2(path: str | os.PathLike, topics: Ros2Topics, mems_rate_hz: float
                                     "flu", reference_imu_rate_hz)
     if topics.gnss:
         t, a = _arrays(path, topics.gnss, rows[topics.gnss])
-        out["gnss"] = GnssFixes(t, a[:, 0] * _DEG, a[:, 1] * _DEG, a[:, 2], _fix_sigma(a))
+        out["gnss"] = GnssFixes(t, a[:, 0] * DEG, a[:, 1] * DEG, a[:, 2], _fix_sigma(a))
     if topics.reference_fix:
         out["reference"] = _reference(path, topics, rows, types)
     return out
@@ -295,13 +295,13 @@ def _reference(path, topics: Ros2Topics, rows, types) -> ReferenceNav:
     # stamps; absolute Unix seconds in float64 resolve only 0.24 us)
     tf, ta = (tf_ns - tf_ns[0]) * 1e-9, (ta_ns - tf_ns[0]) * 1e-9
     quat = quat_bn_from_ros(aa[:, quat_cols])
-    lat = np.interp(ta, tf, fa[:, 0] * _DEG)
-    lon = np.interp(ta, tf, fa[:, 1] * _DEG)
+    lat = np.interp(ta, tf, fa[:, 0] * DEG)
+    lon = np.interp(ta, tf, fa[:, 1] * DEG)
     h = np.interp(ta, tf, fa[:, 2])
     if odom:
         vel = quat_rotate(quat, flu_to_frd(aa[:, 4:7]))
     else:
-        vf = _fix_velocity(tf, fa[:, 0] * _DEG, fa[:, 1] * _DEG, fa[:, 2])
+        vf = _fix_velocity(tf, fa[:, 0] * DEG, fa[:, 1] * DEG, fa[:, 2])
         vel = np.column_stack([np.interp(ta, tf, vf[:, j]) for j in range(3)])
     sigma = _fix_sigma(fa)
     if sigma is not None:
@@ -350,7 +350,7 @@ def _write_fixes(w: Ros2Writer, schema, topic, t, lat, lon, h, sigma, frame_id) 
         ns = round(tk * 1e9)
         w.write_message(topic, schema, {
             "header": _header(tk, frame_id), "status": {"status": 0, "service": 1},
-            "latitude": float(lat[k] / _DEG), "longitude": float(lon[k] / _DEG),
+            "latitude": float(lat[k] / DEG), "longitude": float(lon[k] / DEG),
             "altitude": float(h[k]), "position_covariance": cov,
             "position_covariance_type": 2 if sigma is not None else 0},
             log_time=ns, publish_time=ns)

@@ -7,12 +7,8 @@ from __future__ import annotations
 
 import os
 
-import numpy as np
-
 from memscal.noise.model import NoiseModel
-
-_DEG_H = np.pi / 180.0 / 3600.0
-_MG = 9.80665e-3
+from memscal.units import DEG_H, MG
 
 
 def plot_allan(model: NoiseModel, out: str | os.PathLike, title: str | None = None) -> None:
@@ -24,8 +20,8 @@ def plot_allan(model: NoiseModel, out: str | os.PathLike, title: str | None = No
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(12, 5))
-    for ax, sensor, scale, unit in ((axes[0], model.gyro, _DEG_H, "deg/h"),
-                                    (axes[1], model.accel, _MG, "mg")):
+    for ax, sensor, scale, unit in ((axes[0], model.gyro, DEG_H, "deg/h"),
+                                    (axes[1], model.accel, MG, "mg")):
         for i, (c, f) in enumerate(zip(sensor.curves, sensor.fits, strict=True)):
             color = f"C{i}"
             ax.fill_between(c.tau_s, c.adev_lo / scale, c.adev_hi / scale, color=color,

@@ -33,7 +33,6 @@ RAWIMUSX_ID, INSPVAX_ID, GPS_WEEK_S
 
 from __future__ import annotations
 
-import math
 import struct
 import zlib
 
@@ -41,6 +40,7 @@ import numpy as np
 
 from memscal.nav.transform import euler_to_quat
 from memscal.protocols.base import FrameDecoder, ImuFrame, NavFrame, ParseResult, parse_axes
+from memscal.units import DEG
 
 RAWIMUSX_ID = 1462
 INSPVAX_ID = 1465
@@ -52,14 +52,13 @@ _SHORT = struct.Struct("<3sBHHi")           # 12 bytes
 _RAWIMUSX = struct.Struct("<BBHdI6i")       # 40 bytes
 _INSPVAX = struct.Struct("<IIdddf6d9fIH")   # 126 bytes
 _CRC = struct.Struct("<I")
-_DEG = math.pi / 180.0
 
 #: IMU type (RAWIMUSX field 3) -> (angle LSB rad, velocity LSB m/s), from "Raw IMU Scale
 #: Factors". Type 41 is checked in the tests against the documented RAWIMUSXA example
 #: (its z count times the factor times 125 Hz is 9.86 m/s^2 at rest).
 IMU_SCALES: dict[int, tuple[float, float]] = {
-    31: (720.0 / 2**31 * _DEG, 200.0 / 2**31),                              # ADIS16488
-    41: (0.008 / 65536 / 125 * _DEG, 0.200 / 65536 * 9.80665e-3 / 125),     # Epson G320N
+    31: (720.0 / 2**31 * DEG, 200.0 / 2**31),                              # ADIS16488
+    41: (0.008 / 65536 / 125 * DEG, 0.200 / 65536 * 9.80665e-3 / 125),     # Epson G320N
     58: (2.0**-33, 2.0**-27),                                               # Honeywell HG4930
 }
 
@@ -102,9 +101,9 @@ def encode_inspvax(gps_time_s: float, lat_rad: float, lon_rad: float, height_m: 
     week = int(gps_time_s // GPS_WEEK_S)
     ms = round((gps_time_s - week * GPS_WEEK_S) * 1000)
     vn, ve, vd = (float(v) for v in vel_ned_m_s)
-    body = _INSPVAX.pack(3, 56, lat_rad / _DEG, lon_rad / _DEG, height_m - undulation_m,
-                         undulation_m, vn, ve, -vd, *(float(x) / _DEG for x in rpy_rad),
-                         *pos_sigma_m, *vel_sigma_m_s, *(float(x) / _DEG for x in att_sigma_rad),
+    body = _INSPVAX.pack(3, 56, lat_rad / DEG, lon_rad / DEG, height_m - undulation_m,
+                         undulation_m, vn, ve, -vd, *(float(x) / DEG for x in rpy_rad),
+                         *pos_sigma_m, *vel_sigma_m_s, *(float(x) / DEG for x in att_sigma_rad),
                          0, 0)
     return _frame(_long_header(INSPVAX_ID, len(body), week, ms, sequence), body)
 
@@ -176,7 +175,7 @@ class NovatelDecoder(FrameDecoder):
         lat, lon, h_msl, und = v[2], v[3], v[4], v[5]
         vn, ve, vu, roll, pitch, azim = v[6:12]
         s = v[12:21]
-        return NavFrame(t, lat * _DEG, lon * _DEG, h_msl + und, np.array([vn, ve, -vu]),
-                        euler_to_quat(roll * _DEG, pitch * _DEG, azim * _DEG),
+        return NavFrame(t, lat * DEG, lon * DEG, h_msl + und, np.array([vn, ve, -vu]),
+                        euler_to_quat(roll * DEG, pitch * DEG, azim * DEG),
                         np.array(s[0:3], float), np.array(s[3:6], float),
-                        np.array(s[6:9], float) * _DEG)
+                        np.array(s[6:9], float) * DEG)

@@ -35,16 +35,12 @@ import numpy as np
 
 from memscal.coefficients import CoefficientSet, GaussMarkov, SensorCoefficients
 from memscal.imu_models import (  # noqa: F401  (re-exported: the simulator's vocabulary)
-    ARCSEC,
-    DEG_H,
-    DEG_SQRT_H,
-    M_S_SQRT_H,
-    MG,
     MODELS,
     SensorProfile,
     UnitProfile,
     factory_prior,
 )
+from memscal.units import ARCSEC, DEG_H, DEG_SQRT_H, M_S_SQRT_H, MG
 
 
 @dataclass(frozen=True)
