@@ -17,7 +17,7 @@ document's ``mounting`` where it has one (a calibration that estimated it, memsc
 else the declared mounting of the log the coefficients came from.
 
 Public names: GaussMarkov, SensorCoefficients, Mounting, CoefficientSet, load_coefficients,
-save_coefficients, SCHEMA_NAME, SCHEMA_VERSION.
+save_coefficients, COEFFICIENT_NAMES, SCHEMA_NAME, SCHEMA_VERSION.
 """
 
 from __future__ import annotations
@@ -62,6 +62,14 @@ UNITS = {
 }
 
 SOURCE_KINDS = ("truth", "factory", "bench", "smoother", "ekf", "onboard", "user")
+
+#: The 24 estimated coefficients, in the order of every calibration vector and covariance
+#: in memscal (the smoother's C, comparisons, reports): gyro bias, accel bias, then the
+#: gyro and accel matrices row by row. Names are the document's fields with indices.
+COEFFICIENT_NAMES: tuple[str, ...] = tuple(
+    [f"gyro.bias[{i}]" for i in range(3)] + [f"accel.bias[{i}]" for i in range(3)]
+    + [f"gyro.matrix[{i}][{j}]" for i in range(3) for j in range(3)]
+    + [f"accel.matrix[{i}][{j}]" for i in range(3) for j in range(3)])
 
 
 def _vec(value, name: str, shape: tuple[int, ...]) -> np.ndarray:

@@ -41,7 +41,13 @@ from typing import Any
 import numpy as np
 
 from memscal import __version__
-from memscal.coefficients import CoefficientSet, SensorCoefficients, load_coefficients
+from memscal.coefficients import (
+    COEFFICIENT_NAMES,
+    CoefficientSet,
+    SensorCoefficients,
+    load_coefficients,
+)
+from memscal.ekf import model as M
 from memscal.errors import MemscalError
 from memscal.jsonfile import read_text, to_json_types, write_text_atomic
 from memscal.quality import summary_lines
@@ -51,12 +57,6 @@ SCHEMA_NAME = "memscal.compare"
 SCHEMA_VERSION = 1
 
 _AX = "xyz"
-#: The 24 coefficients, in the order of every vector of this module (the smoother's order,
-#: memscal.graph.factors.CAL_NAMES; the filter's own covariance order is different).
-COEFFICIENT_NAMES: tuple[str, ...] = tuple(
-    [f"gyro.bias[{i}]" for i in range(3)] + [f"accel.bias[{i}]" for i in range(3)]
-    + [f"gyro.matrix[{i}][{j}]" for i in range(3) for j in range(3)]
-    + [f"accel.matrix[{i}][{j}]" for i in range(3) for j in range(3)])
 
 
 
@@ -564,27 +564,14 @@ def _ekf_estimate(res) -> Estimate:
     """Filter result -> Estimate in COEFFICIENT_NAMES order (its own covariance order is
     bg, vec Kg, ba, vec Ka; mapped by name)."""
     c = res.coefficients
-    own = {n: k for k, n in enumerate(res.calibration_names)}
-    perm = []
-    for name in COEFFICIENT_NAMES:
-        sensor, rest = name.split(".", 1)
-        kind = "bias" if rest.startswith("bias") else "matrix"
-        idx = [int(x) for x in re.findall(r"\d", rest)]
-        perm.append(own[f"{sensor}.{kind}_{''.join(_AX[i] for i in idx)}"])
-    perm_a = np.asarray(perm)
+    perm_a = np.asarray([list(res.calibration_names).index(n) for n in COEFFICIENT_NAMES])
     cov = np.asarray(res.calibration_covariance)[np.ix_(perm_a, perm_a)]
     est = estimate_from_coefficients(c, "filter", cov, {
         "kind": "ekf", "detail": c.source_detail, "module": "memscal.ekf"})
     # history: coefficients after each update, sigmas of the calibration error states
     h = res.history
     names = list(h.state_names)
-    cols = []
-    for name in COEFFICIENT_NAMES:
-        sensor, rest = name.split(".", 1)
-        idx = "".join(_AX[int(x)] for x in re.findall(r"\d", rest))
-        pre = ("bg" if rest.startswith("bias") else "Kg") if sensor == "gyro" else (
-            "ba" if rest.startswith("bias") else "Ka")
-        cols.append(names.index(f"{pre}_{idx}"))
+    cols = [names.index(M.CAL_NAMES[k]) for k in M.TO_COEFFICIENT_ORDER]
     value = np.hstack([h.gyro_bias, h.accel_bias, h.gyro_matrix, h.accel_matrix])
     est.history = EstimateHistory(np.asarray(h.time_s, float), value,
                                   np.asarray(h.sigma)[:, cols])

@@ -854,9 +854,7 @@ def _filter_pass(log: CalibrationLog, cfg: EkfConfig, factory: CoefficientSet | 
                      "skipped_mems_gap": st["skipped_mems_gap"],
                      "skipped_reference_gap": st["skipped_reference_gap"],
                      "mean_nis": st["nis_sum"] / st["accepted"] if st["accepted"] else None}
-    cal_names = tuple(n.replace("bg_", "gyro.bias_").replace("ba_", "accel.bias_")
-                      .replace("Kg_", "gyro.matrix_").replace("Ka_", "accel.matrix_")
-                      for n in M.CAL_NAMES)
+    cal_names = M.CAL_COEFFICIENT_NAMES
     cfg_dict = asdict(cfg)
     report = {
         "ekf": {

@@ -79,6 +79,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from memscal.coefficients import COEFFICIENT_NAMES
 from memscal.nav import earth
 
 PSI = slice(0, 3)
@@ -141,6 +142,23 @@ def _names() -> list[str]:
 STATE_NAMES: tuple[str, ...] = tuple(_names())
 #: Names of the 24 calibration states, in the order of ``CAL``.
 CAL_NAMES: tuple[str, ...] = STATE_NAMES[CAL]
+
+
+def _coefficient_name(state: str) -> str:
+    """A calibration state's coefficient name (memscal.coefficients): bg_x ->
+    gyro.bias[0], Ka_yz -> accel.matrix[1][2]."""
+    kind, axes = state.split("_")
+    sensor = "gyro" if kind[-1] == "g" else "accel"
+    idx = "".join(f"[{_AX.index(a)}]" for a in axes)
+    return f"{sensor}.{'bias' if kind[0] == 'b' else 'matrix'}{idx}"
+
+
+#: The calibration states' coefficient names, in the order of ``CAL``.
+CAL_COEFFICIENT_NAMES: tuple[str, ...] = tuple(_coefficient_name(n) for n in CAL_NAMES)
+#: Indices into ``CAL`` in memscal.coefficients.COEFFICIENT_NAMES order (a covariance of
+#: the calibration states, permuted by these, is in the order of every other estimate).
+TO_COEFFICIENT_ORDER: tuple[int, ...] = tuple(CAL_COEFFICIENT_NAMES.index(n)
+                                              for n in COEFFICIENT_NAMES)
 
 
 @dataclass

@@ -35,6 +35,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
+from memscal.coefficients import COEFFICIENT_NAMES
 from memscal.nav.transform import skew
 
 C_KEY = gtsam.symbol("c", 0)
@@ -46,9 +47,7 @@ CAL_DIM = 24
 #: Dimension of C: the calibration and the MEMS-to-reference time offset.
 C_DIM = 25
 #: Names of the 24 calibration elements, in the order of C.
-CAL_NAMES = ([f"gyro.bias[{i}]" for i in range(3)] + [f"accel.bias[{i}]" for i in range(3)]
-             + [f"gyro.matrix[{i}][{j}]" for i in range(3) for j in range(3)]
-             + [f"accel.matrix[{i}][{j}]" for i in range(3) for j in range(3)])
+CAL_NAMES = list(COEFFICIENT_NAMES)
 #: Names of all elements of C.
 C_NAMES = [*CAL_NAMES, "time_offset_s"]
 SL_BG, SL_BA, SL_KG, SL_KA = slice(0, 3), slice(3, 6), slice(6, 15), slice(15, 24)
