@@ -23,6 +23,7 @@ from memscal.bench.session import BenchSession
 from memscal.coefficients import CoefficientSet, SensorCoefficients
 from memscal.errors import MemscalError
 from memscal.nav import transform
+from memscal.nav.error_model import correct
 
 METHODS = ("ls", "filter", "ferraris")
 
@@ -147,8 +148,6 @@ def calibrate_bench(session: BenchSession, segments: list[Segment], method: str 
 
     seg_report = []
     gravity = session.gravity_m_s2
-    inv_ka = np.linalg.inv(np.eye(3) + a_est.matrix)
-    inv_kg = np.linalg.inv(np.eye(3) + g_est.matrix)
     norm_err, angle_err = [], []
     for s in segments:
         dur = s.n / session.rate_hz
@@ -160,7 +159,7 @@ def calibrate_bench(session: BenchSession, segments: list[Segment], method: str 
             entry["accel_residual_m_s2"], entry["accel_residual_normalized"] = a_res[s.name]
         if s.kind == "static":
             f = session.dvel_m_s[s.start:s.stop].sum(axis=0) / dur
-            corrected = float(np.linalg.norm(inv_ka @ (f - a_est.bias)))
+            corrected = float(np.linalg.norm(correct(f, a_est.bias, a_est.matrix, 1.0)))
             entry.update(raw_accel_norm_m_s2=float(np.linalg.norm(f)),
                          corrected_accel_norm_m_s2=corrected, gravity_m_s2=gravity)
             norm_err.append(corrected - gravity)
@@ -168,7 +167,7 @@ def calibrate_bench(session: BenchSession, segments: list[Segment], method: str 
             turned = session.dtheta_rad[s.start:s.stop].sum(axis=0)
             table_angle = s.angle_rad if s.angle_rad is not None else s.rate_rad_s * dur
             raw = float(s.axis @ turned)
-            corr = float(s.axis @ (inv_kg @ (turned - g_est.bias * dur)))
+            corr = float(s.axis @ correct(turned, g_est.bias, g_est.matrix, dur))
             entry.update(table_angle_rad=table_angle, raw_angle_rad=raw,
                          corrected_angle_rad=corr, table_angle_deg=np.rad2deg(table_angle),
                          raw_angle_deg=np.rad2deg(raw), corrected_angle_deg=np.rad2deg(corr))
@@ -233,7 +232,6 @@ def gravity_transitions(session: BenchSession, segments: list[Segment],
     rate over the gap (<= 0.25 deg per minute) is not modelled."""
     statics = sorted((s for s in segments if s.kind == "static"), key=lambda s: s.start)
     out = []
-    eye = np.eye(3)
     for a, b in itertools.pairwise(statics):
         gap = (b.start - a.stop) / session.rate_hz
         if gap <= 0 or gap > max_gap_s:
@@ -244,11 +242,10 @@ def gravity_transitions(session: BenchSession, segments: list[Segment],
         entry = {"from": a.name, "to": b.name, "gap_s": gap,
                  "raw_error_deg": _angle_deg(_turn(inc).T @ f_a, f_b)}
         if gyro is not None and accel is not None:
-            ka = np.linalg.inv(eye + accel.matrix)
             dt = session.dt_s
-            fa_c = ka @ (f_a - accel.bias * dt)
-            fb_c = ka @ (f_b - accel.bias * dt)
-            inc_c = (inc - gyro.bias * dt) @ np.linalg.inv(eye + gyro.matrix).T
+            fa_c = correct(f_a, accel.bias, accel.matrix, dt)
+            fb_c = correct(f_b, accel.bias, accel.matrix, dt)
+            inc_c = correct(inc, gyro.bias, gyro.matrix, dt)
             entry["corrected_error_deg"] = _angle_deg(_turn(inc_c).T @ fa_c, fb_c)
         out.append(entry)
     return out

@@ -48,6 +48,7 @@ from memscal.imu_models import UNKNOWN
 from memscal.io.records import CalibrationLog, ImuSamples
 from memscal.nav import earth, increments, strapdown, transform
 from memscal.nav.epochs import outages, select_epochs
+from memscal.nav.error_model import correct
 from memscal.nav.interpolate import interpolate_reference
 from memscal.noise.auto import fill_missing_noise, identify_noise, needs_noise
 from memscal.quality import assess, clock_warnings
@@ -633,10 +634,8 @@ def _filter_pass(log: CalibrationLog, cfg: EkfConfig, factory: CoefficientSet | 
             raise MemscalError(f"MEMS time stamps not increasing near t = {mt[ka_]:.3f} s")
         tp0 = _time.perf_counter()
         # 1. corrected increments and mechanization
-        ik_g = np.linalg.inv(eye3 + kg)
-        ik_a = np.linalg.inv(eye3 + ka)
-        cth = (mth[ka_:kb_ + 1] - (bg + ggm)[None, :] * dts[:, None]) @ ik_g.T
-        cdv = (mdv[ka_:kb_ + 1] - (ba + agm)[None, :] * dts[:, None]) @ ik_a.T
+        cth = correct(mth[ka_:kb_ + 1], bg + ggm, kg, dts)
+        cdv = correct(mdv[ka_:kb_ + 1], ba + agm, ka, dts)
         t_int = mt[ka_:kb_ + 1]
         dt_i = float(t_int[-1] - t_int[0])
         gap = bool(np.any(mgap[ka_ + 1:kb_ + 1]))

@@ -36,6 +36,7 @@ from memscal.io.records import CalibrationLog, ImuSamples, LogMetadata, Referenc
 from memscal.io.timing import SampleClock
 from memscal.nav import increments
 from memscal.nav.epochs import Epochs, outages, select_epochs
+from memscal.nav.error_model import correct
 
 
 @dataclass
@@ -358,12 +359,10 @@ class Smoother:
         a, b = np.searchsorted(raw.time_s, [times[0] - 4.0, times[-1] + 4.0])
         a = max(int(a), 1)
         lin = self.lin
-        dt = np.diff(raw.time_s[a - 1:b])[:, None]
+        dt = np.diff(raw.time_s[a - 1:b])
         mems = ImuSamples(raw.time_s[a:b] + lin.tau,
-                          (raw.dtheta_rad[a:b] - lin.bg * dt) @ np.linalg.inv(np.eye(3)
-                                                                              + lin.kg).T,
-                          (raw.dvel_m_s[a:b] - lin.ba * dt) @ np.linalg.inv(np.eye(3)
-                                                                            + lin.ka).T)
+                          correct(raw.dtheta_rad[a:b], lin.bg, lin.kg, dt),
+                          correct(raw.dvel_m_s[a:b], lin.ba, lin.ka, dt))
         rimu = self._rimu.get()
         imus = ([] if rimu is None else [(rimu, False)]) + [(mems, True)]
         return problem.fill_outages(ref, spacing, imus, self.meta)
@@ -421,10 +420,8 @@ class Smoother:
             ba = lin.ba + drift[:, :3]
         else:
             bg, ba = lin.bg, lin.ba
-        tinv_g = np.linalg.inv(np.eye(3) + lin.kg)
-        tinv_a = np.linalg.inv(np.eye(3) + lin.ka)
-        dth = (sp.dtheta_rad - bg * dt[:, None]) @ tinv_g.T
-        dv = (sp.dvel_m_s - ba * dt[:, None]) @ tinv_a.T
+        dth = correct(sp.dtheta_rad, bg, lin.kg, dt)
+        dv = correct(sp.dvel_m_s, ba, lin.ka, dt)
         cs_th = np.cumsum(dth, axis=0)
         cs_dv = np.cumsum(dv, axis=0)
         theta_c = cs_th[rel[1:]] - cs_th[rel[:-1]]

@@ -10,7 +10,8 @@ density N (rad/sqrt(s)) giving an increment error of std ``N sqrt(dt)`` (angle r
 likewise for velocity increments. First-order Gauss-Markov drift uses its exact discrete form
 ``b_k = exp(-A dt) b_(k-1) + sigma sqrt(1 - exp(-2 A dt)) w_k``.
 
-Public names: apply_errors, correct_increments, gauss_markov_series, white_noise_increments.
+Public names: apply_errors, correct, correct_increments, gauss_markov_series,
+white_noise_increments.
 """
 
 from __future__ import annotations
@@ -74,6 +75,16 @@ def apply_errors(true: ImuSamples, coeffs: CoefficientSet, rng: np.random.Genera
     return ImuSamples(true.time_s.copy(), dth, dv, true.temperature_c, true.counter), drifts
 
 
+def correct(inc: np.ndarray, bias, matrix: np.ndarray, dt_s) -> np.ndarray:
+    """The model inverted for increments in sensor axes: ``(inc - bias dt) (I + K)^-T`` per
+    row. inc (N, 3) or (3,) (rad or m/s); bias (3,) or (N, 3) (rad/s or m/s^2, drift
+    included where given); matrix K (3, 3); dt_s scalar or (N,) s, each increment's span."""
+    dt = np.asarray(dt_s, float)
+    if dt.ndim == 1:
+        dt = dt[:, None]
+    return (inc - np.asarray(bias) * dt) @ np.linalg.inv(np.eye(3) + matrix).T
+
+
 def correct_increments(meas: ImuSamples, coeffs: CoefficientSet,
                        nominal_dt_s: float | None = None,
                        gyro_drift_rad_s: np.ndarray | None = None,
@@ -85,8 +96,7 @@ def correct_increments(meas: ImuSamples, coeffs: CoefficientSet,
     dt = _sample_dt(meas.time_s, nominal_dt_s)[:, None]
 
     def one(inc, sc: SensorCoefficients, drift):
-        b = sc.bias[None, :] if drift is None else sc.bias[None, :] + drift
-        return (inc - b * dt) @ np.linalg.inv(np.eye(3) + sc.matrix).T
+        return correct(inc, sc.bias if drift is None else sc.bias + drift, sc.matrix, dt)
 
     return ImuSamples(meas.time_s.copy(), one(meas.dtheta_rad, coeffs.gyro, gyro_drift_rad_s),
                       one(meas.dvel_m_s, coeffs.accel, accel_drift_m_s2),
