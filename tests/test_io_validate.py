@@ -12,7 +12,7 @@ from memscal.errors import LogFormatError
 from memscal.io import schemas as S
 from memscal.io.reader import read_log
 from memscal.io.records import ReferenceNav
-from memscal.io.validate import analyze_file, analyze_log, validate, validate_file
+from memscal.io.validate import analyze_file, analyze_log, read_validated, validate, validate_file
 from memscal.io.writer import LogWriter, write_log
 
 MEMS, REF = S.TOPIC_MEMS, S.TOPIC_REFERENCE
@@ -146,11 +146,11 @@ def test_fatal_findings_stop_read_log_with_a_clear_message(tmp_path, caplog):
     assert len(read_log(path).reference) == len(log.reference)  # reading alone works
     with pytest.raises(LogFormatError, match=r"apart.mcap: unusable calibration log: "
                                              r"/reference/nav time_s: no overlap"):
-        read_log(path, validate=True)
+        read_validated(path)
     log, _ = _plant("NaN")
     write_log(path, log)
     with caplog.at_level("WARNING", logger="memscal.io"):
-        read_log(path, validate=True)  # errors do not stop reading: they are logged
+        read_validated(path)  # errors do not stop reading: they are logged
     assert "dvel_m_s" in caplog.text and "NaN" in caplog.text
 
 

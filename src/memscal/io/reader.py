@@ -18,7 +18,7 @@ Public names:
                         .iter_batches(topics, start_s, end_s) -> Iterator[(topic, record)],
                         .read() -> CalibrationLog
     ChannelInfo         one channel: topic, schema, messages, samples, first/last time (s)
-    read_log(path, validate=False) -> CalibrationLog
+    read_log(path) -> CalibrationLog (memscal.io.validate.read_validated also checks it)
 
 Times in s. Sample windows ``start_s <= time_s <= end_s`` read the file from its start (the
 rate conversion needs the previous sample) and skip the chunks after ``end_s``; they assume
@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import io
 import json
-import logging
 import os
 import struct
 from collections.abc import Iterable, Iterator
@@ -47,8 +46,6 @@ from memscal.errors import LogFormatError
 from memscal.io import schemas as S
 from memscal.io.cdr import CdrError, decode_batch, decode_times
 from memscal.io.records import CalibrationLog, GnssFixes, ImuSamples, ReferenceNav
-
-_log = logging.getLogger("memscal.io")
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 _RECORDS = {Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel, Opcode.CHUNK: Chunk,
@@ -540,17 +537,7 @@ def _topic_order(info: ChannelInfo) -> tuple[int, str]:
     return (order.index(info.topic) if info.topic in order else len(order), info.topic)
 
 
-def read_log(path: str | os.PathLike, validate: bool = False) -> CalibrationLog:
-    """Read a whole log. With ``validate`` the data are checked (memscal.io.validate): fatal
-    findings raise LogFormatError, errors and warnings are logged to ``memscal.io``."""
+def read_log(path: str | os.PathLike) -> CalibrationLog:
+    """Read a whole log (its data unchecked: memscal.io.validate.read_validated checks)."""
     with LogReader(path) as reader:
-        log = reader.read()
-        if not validate:
-            return log
-        from memscal.io.validate import raise_if_fatal, reader_findings, validate_log
-        findings = reader_findings(reader) + validate_log(log)
-    raise_if_fatal(findings, str(path))
-    for finding in findings:
-        if finding.severity in ("error", "warning"):
-            _log.warning("%s: %s", path, finding)
-    return log
+        return reader.read()

@@ -29,10 +29,13 @@ Public names:
     validate_file(path) -> list[Finding];  validate_log(log) -> list[Finding]
     validate(path or CalibrationLog) -> list[Finding]
     reader_findings(LogReader) -> list[Finding];  raise_if_fatal(findings, source)
+    read_validated(path) -> CalibrationLog  read and check: fatal findings raise
+                                            LogFormatError, errors and warnings are logged
 """
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 from dataclasses import asdict, dataclass, field
@@ -61,6 +64,8 @@ TURNING_RAD = 0.05         # reference rotation in a 1-s bin that counts as turn
 QUAT_TOLERANCE = 1e-5
 TIME_BASES = ("gps", "host_monotonic", "unix", "sim")
 _SHOW = 5                  # examples listed per finding
+
+_log = logging.getLogger("memscal.io")
 
 
 @dataclass
@@ -549,6 +554,19 @@ def validate(source: str | os.PathLike | CalibrationLog) -> list[Finding]:
     if isinstance(source, CalibrationLog):
         return validate_log(source)
     return validate_file(source)
+
+
+def read_validated(path: str | os.PathLike) -> CalibrationLog:
+    """Read a whole log and check it: fatal findings raise LogFormatError naming the file,
+    errors and warnings are logged to ``memscal.io``."""
+    with LogReader(path) as reader:
+        log = reader.read()
+        findings = reader_findings(reader) + validate_log(log)
+    raise_if_fatal(findings, str(path))
+    for finding in findings:
+        if finding.severity in ("error", "warning"):
+            _log.warning("%s: %s", path, finding)
+    return log
 
 
 def raise_if_fatal(findings: list[Finding], source: str) -> None:
