@@ -9,8 +9,14 @@ import time
 import numpy as np
 
 from memscal.cli.fit_lines import fit_lines
+from memscal.cli.input_options import (
+    add_factory_option,
+    add_noise_option,
+    add_truth_option,
+    load_inputs,
+)
 from memscal.cli.tuning_options import add_tuning_options, tuning_options
-from memscal.coefficients import load_coefficients, save_coefficients
+from memscal.coefficients import save_coefficients
 from memscal.graph.config import SmootherConfig, tuning_fields
 from memscal.progress import Progress
 
@@ -28,12 +34,8 @@ def register(sub) -> None:
             "identified drift models, residuals and solver information."))
     p.add_argument("log", metavar="LOG.mcap", help="calibration log")
     p.add_argument("--out", required=True, metavar="RESULT.json", help="coefficients to write")
-    p.add_argument("--factory", metavar="F.json",
-                   help="factory coefficients of raw data (prior mean and sigma); default: "
-                        "the log's factory_coefficients (already applied) or broad defaults")
-    p.add_argument("--noise", metavar="NOISE.json",
-                   help="noise file of `memscal noise`: its white-noise densities and drift "
-                        "models replace those of the prior")
+    add_factory_option(p)
+    add_noise_option(p)
     p.add_argument("--keyframe-dt", type=float, default=1.0, metavar="S",
                    help="keyframe interval, s (default 1)")
     p.add_argument("--chunk", type=int, default=100, metavar="N",
@@ -63,8 +65,7 @@ def register(sub) -> None:
     add_tuning_options(p)
     p.add_argument("--solver", choices=("isam2", "lm"), default="isam2",
                    help="solver of the final relinearization passes (default isam2, QR)")
-    p.add_argument("--truth", metavar="TRUTH.json",
-                   help="known true coefficients (simulation): report the errors in sigmas")
+    add_truth_option(p)
     p.add_argument("--report", metavar="OUT.png",
                    help="plot: estimates with 3-sigma while streaming, drift series, dS")
     p.add_argument("--strict", action="store_true",
@@ -88,13 +89,7 @@ def run(args) -> int:
                          estimate_time_offset=not args.no_time_offset,
                          regularize_stamps=not args.stamps_as_logged,
                          **tuning_fields(tuning_options(args)))
-    factory = load_coefficients(args.factory) if args.factory else None
-    truth = load_coefficients(args.truth) if args.truth else None
-    noise = None
-    if args.noise:
-        from memscal.noise.model import load_noise
-
-        noise = load_noise(args.noise)
+    factory, noise, truth = load_inputs(args)
     bar = Progress("calibrate", enabled=not args.quiet)
     t0 = time.perf_counter()
     result = calibrate_file(args.log, cfg, factory, noise=noise,

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import time
 
+from memscal.cli.input_options import add_factory_option, add_truth_option, load_inputs
 from memscal.cli.tuning_options import add_tuning_options, tuning_options
 from memscal.errors import MemscalError
 from memscal.jsonfile import write_text_atomic
@@ -49,8 +50,9 @@ def register(sub) -> None:
     p.add_argument("--ekf-estimates", metavar="FILE",
                    help="your on-board filter's estimates (JSON/CSV/MCAP, docs/compare.md) "
                         "for the compare report (implies --compare)")
-    p.add_argument("--factory", metavar="F.json", help="factory coefficients (prior)")
-    p.add_argument("--truth", metavar="TRUTH.json", help="known truth (simulation; compare)")
+    add_factory_option(p)
+    add_truth_option(p, "known true coefficients (simulation): the job's compare reports "
+                        "the errors")
     p.add_argument("--keyframe-dt", type=float, metavar="S", help="keyframe interval, s")
     for name in ("increments", "attitude", "velocity", "position"):
         p.add_argument(f"--no-{name}", action="store_true",
@@ -115,7 +117,6 @@ def _client(args):
 
 
 def _options(args) -> dict:
-    from memscal.coefficients import load_coefficients
 
     opts: dict = {}
     if args.keyframe_dt is not None:
@@ -130,10 +131,11 @@ def _options(args) -> dict:
     if args.standstill:
         opts["use_standstill"] = True
     opts.update(tuning_options(args))
-    if args.factory:
-        opts["factory"] = load_coefficients(args.factory).to_json()
-    if args.truth:
-        opts["truth"] = load_coefficients(args.truth).to_json()
+    factory, _, truth = load_inputs(args)
+    if factory is not None:
+        opts["factory"] = factory.to_json()
+    if truth is not None:
+        opts["truth"] = truth.to_json()
     return opts
 
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 
-from memscal.coefficients import load_coefficients
+from memscal.cli.input_options import add_factory_option, add_truth_option, load_inputs
 from memscal.errors import MemscalError
 
 
@@ -33,17 +33,15 @@ def register(sub) -> None:
     p.add_argument("log", metavar="LOG.mcap", help="calibration log")
     p.add_argument("--out", "-o", required=True, metavar="COMPARE.json",
                    help="comparison document to write (docs/compare.md)")
-    p.add_argument("--truth", metavar="TRUTH.json",
-                   help="known true coefficients (simulation, memscal simulate --truth-out): "
+    add_truth_option(p, "known true coefficients (simulation, memscal simulate --truth-out): "
                         "report every estimate's error")
     p.add_argument("--ekf-estimates", metavar="FILE",
                    help="your own filter's estimates: coefficients JSON, CSV series or MCAP "
                         "(JSON channel, see --estimates-topic); the last epoch is final")
     p.add_argument("--estimates-topic", default="/onboard/estimates", metavar="TOPIC",
                    help="MCAP topic of --ekf-estimates (default /onboard/estimates)")
-    p.add_argument("--factory", metavar="F.json",
-                   help="factory coefficients of raw data: prior of both estimators and one "
-                        "more free-inertial set")
+    add_factory_option(p, "factory coefficients of raw data: prior of both estimators and "
+                          "one more free-inertial set")
     p.add_argument("--report", metavar="OUT.html",
                    help="self-contained HTML report; its PNG plots are written next to it")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress output")
@@ -56,8 +54,7 @@ def run(args) -> int:
     from memscal.progress import Progress
 
     # inputs are checked before the (long) estimators run
-    truth = load_coefficients(args.truth) if args.truth else None
-    factory = load_coefficients(args.factory) if args.factory else None
+    factory, _, truth = load_inputs(args)
     user = (read_user_estimates(args.ekf_estimates, args.estimates_topic)
             if args.ekf_estimates else None)
     log = read_log(args.log)

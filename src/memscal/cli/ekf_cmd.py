@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from memscal.cli.fit_lines import fit_lines
-from memscal.coefficients import load_coefficients, save_coefficients
+from memscal.cli.input_options import add_factory_option, add_noise_option, load_inputs
+from memscal.coefficients import save_coefficients
 from memscal.errors import MemscalError
 from memscal.units import DEG_H, MG
 
@@ -32,12 +33,8 @@ def register(sub) -> None:
     p.add_argument("log", metavar="LOG.mcap", help="calibration log")
     p.add_argument("--out", "-o", required=True, metavar="RESULT.json",
                    help="coefficients file to write")
-    p.add_argument("--factory", metavar="F.json",
-                   help="prior coefficients file (its values are the prior mean of the "
-                        "errors in the logged data, its sigmas the prior uncertainty)")
-    p.add_argument("--noise", metavar="NOISE.json",
-                   help="noise file of `memscal noise`: its white-noise densities and drift "
-                        "models replace those of the prior")
+    add_factory_option(p)
+    add_noise_option(p)
     p.add_argument("--update-dt", type=float, default=1.0, metavar="S",
                    help="update interval, s (default 1)")
     p.add_argument("--no-position", action="store_true", help="do not use Z_K (position)")
@@ -73,12 +70,12 @@ def run(args) -> int:
 
     if args.no_position and args.no_velocity and args.no_theta and args.no_va:
         raise MemscalError("all observation types are switched off; nothing to estimate from")
-    factory = load_coefficients(args.factory) if args.factory else None
+    factory, noise, _ = load_inputs(args)
     log = read_log(args.log)
-    if args.noise:
-        from memscal.noise.model import load_noise, with_noise_prior
+    if noise is not None:
+        from memscal.noise.model import with_noise_prior
 
-        factory, log.metadata = with_noise_prior(factory, log.metadata, load_noise(args.noise))
+        factory, log.metadata = with_noise_prior(factory, log.metadata, noise)
     cfg = EkfConfig(update_dt_s=args.update_dt, use_position=not args.no_position,
                     use_velocity=not args.no_velocity, use_theta=not args.no_theta,
                     use_va=not args.no_va, reference_increments=args.reference_increments,

@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from memscal.cli.input_options import add_noise_option, add_truth_option, load_inputs
+
 
 def register(sub) -> None:
     from memscal.sim import profiles
@@ -38,10 +40,8 @@ def register(sub) -> None:
                    choices=sorted(profiles.PROFILES),
                    help="sensor profile whose sigmas are the change of the unit between the "
                         "bench and the drive (default gkv10-bench: ~0.4 deg/h)")
-    p.add_argument("--noise", metavar="NOISE.json",
-                   help="noise file (memscal noise): drift and noise models of both levels")
-    p.add_argument("--truth", metavar="TRUTH.json",
-                   help="true coefficients during the drive (simulation): a fifth dS curve")
+    add_noise_option(p, "noise file (memscal noise): drift and noise models of both levels")
+    add_truth_option(p, "true coefficients during the drive (simulation): a fifth dS curve")
     p.add_argument("--title", default=None, help="title of the plot and report")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=run)
@@ -49,7 +49,6 @@ def register(sub) -> None:
 
 def run(args) -> int:
     from memscal.bench import detect_segments, load_segments, read_bench_log
-    from memscal.coefficients import load_coefficients
     from memscal.io.reader import read_log
     from memscal.pipeline import run_pipeline, write_report
     from memscal.progress import Progress
@@ -59,12 +58,7 @@ def run(args) -> int:
         segments = load_segments(args.segments, session.time_s)
     elif segments is None:
         segments = detect_segments(session)
-    noise = None
-    if args.noise:
-        from memscal.noise.model import load_noise
-
-        noise = load_noise(args.noise)
-    truth = load_coefficients(args.truth) if args.truth else None
+    _, noise, truth = load_inputs(args)
     log = read_log(args.drive)
     result = run_pipeline(session, segments, log, bench_method=args.bench_method,
                           repeatability=args.repeatability, noise=noise, truth=truth,
