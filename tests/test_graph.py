@@ -44,9 +44,9 @@ def test_preintegrated_deltas_match_the_true_trajectory():
     rot, vel = [], []
     for k in range(n):
         dr = gtsam.Rot3.Expmap(m["phi"][k]).matrix()
-        rot.append(gtsam.Rot3.Logmap(gtsam.Rot3(dr.T @ ref.rot_eb[k].T @ ref.rot_eb[k + 1])))
+        rot.append(gtsam.Rot3.Logmap(gtsam.Rot3(dr.T @ ref.rot_be[k].T @ ref.rot_be[k + 1])))
         dt = m["dt"][k]
-        vel.append(ref.rot_eb[k].T @ (ref.vel_e[k + 1] - ref.vel_e[k]
+        vel.append(ref.rot_be[k].T @ (ref.vel_e[k + 1] - ref.vel_e[k]
                                       - ref.gravity_e[k] * dt) - m["dvel"][k])
     assert np.abs(rot).max() < 1e-7          # rad per 1 s interval (0.02 deg/h would be 1e-7)
     assert np.abs(np.mean(vel, axis=0)).max() < 1e-7     # m/s, no systematic error

@@ -38,14 +38,14 @@ def test_geodetic_ecef_round_trip_and_known_point():
 
 def test_ned_axes_point_where_they_should():
     lat, lon = np.deg2rad(60.0), np.deg2rad(30.0)
-    c_en = transform.dcm_ecef_to_ned(lat, lon).T
+    c_ne = transform.dcm_ecef_to_ned(lat, lon).T
     r = transform.geodetic_to_ecef(lat, lon, 0.0)
     # down points towards the Earth's interior and along the ellipsoid normal
     r_up = transform.geodetic_to_ecef(lat, lon, 10.0)
-    np.testing.assert_allclose((r - r_up) / 10.0, c_en[:, 2], atol=1e-9)
+    np.testing.assert_allclose((r - r_up) / 10.0, c_ne[:, 2], atol=1e-9)
     # north is the direction of increasing latitude
     r_n = transform.geodetic_to_ecef(lat + 1e-7, lon, 0.0)
-    np.testing.assert_allclose((r_n - r) / np.linalg.norm(r_n - r), c_en[:, 0], atol=1e-6)
+    np.testing.assert_allclose((r_n - r) / np.linalg.norm(r_n - r), c_ne[:, 0], atol=1e-6)
     # Earth rate in NED equals the ECEF z axis rate rotated into NED
     np.testing.assert_allclose(earth.earth_rate_ned(lat),
                                transform.dcm_ecef_to_ned(lat, lon) @ [0, 0, earth.RATE])

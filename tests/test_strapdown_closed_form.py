@@ -38,26 +38,26 @@ class Circle:
         x_b = -s * self.n + c * self.e
         z_b = np.broadcast_to(-self.u, x_b.shape)
         y_b = np.cross(z_b, x_b)
-        c_eb = np.stack([x_b, y_b, z_b], axis=-1)          # body -> ECEF (columns)
-        return r, v, a, c_eb
+        c_be = np.stack([x_b, y_b, z_b], axis=-1)          # body -> ECEF (columns)
+        return r, v, a, c_be
 
     def imu(self, t):
         """True body rate (rad/s) and specific force (m/s^2) in body axes."""
-        r, v, a, c_eb = self.kinematics(t)
+        r, v, a, c_be = self.kinematics(t)
         lat, lon, h = transform.ecef_to_geodetic(r)
         _, _, up = _tangent_basis(lat, lon) if np.ndim(lat) == 0 else (None, None, np.stack(
             [np.cos(lat) * np.cos(lon), np.cos(lat) * np.sin(lon), np.sin(lat)], axis=-1))
         g_e = -earth.normal_gravity(lat, h)[..., None] * up
         f_e = a + 2.0 * np.cross(OMEGA, v) - g_e
-        w_ib_b = np.einsum("...ji,j->...i", c_eb, OMEGA) + np.array([0.0, 0.0, self.wc])
-        return w_ib_b, np.einsum("...ji,...j->...i", c_eb, f_e)
+        w_ib_b = np.einsum("...ji,j->...i", c_be, OMEGA) + np.array([0.0, 0.0, self.wc])
+        return w_ib_b, np.einsum("...ji,...j->...i", c_be, f_e)
 
     def nav_state(self, t):
-        r, v, _, c_eb = self.kinematics(np.array([t]))
+        r, v, _, c_be = self.kinematics(np.array([t]))
         lat, lon, h = transform.ecef_to_geodetic(r[0])
-        c_ne = transform.dcm_ecef_to_ned(lat, lon)
-        q = transform.dcm_to_quat(c_ne @ c_eb[0])
-        return strapdown.NavState(t, float(lat), float(lon), float(h), c_ne @ v[0], q)
+        c_en = transform.dcm_ecef_to_ned(lat, lon)
+        q = transform.dcm_to_quat(c_en @ c_be[0])
+        return strapdown.NavState(t, float(lat), float(lon), float(h), c_en @ v[0], q)
 
 
 def _increments(model, t):
@@ -78,24 +78,24 @@ def test_circle_one_hour_matches_closed_form(lat_deg):
     dth = np.vstack([dth[:1], dth])
     dv = np.vstack([dv[:1], dv])
     sol = strapdown.integrate(model.nav_state(0.0), t, dth, dv, vertical="free")
-    r_true, v_true, _, c_eb = model.kinematics(t[-1:])
+    r_true, v_true, _, c_be = model.kinematics(t[-1:])
     r_nav = transform.geodetic_to_ecef(sol.lat_rad[-1], sol.lon_rad[-1], sol.height_m[-1])
     assert np.linalg.norm(r_nav - r_true[0]) < 0.05         # m after one hour (1.3 mm seen)
-    c_ne = transform.dcm_ecef_to_ned(sol.lat_rad[-1], sol.lon_rad[-1])
-    assert np.linalg.norm(sol.vel_ned_m_s[-1] - c_ne @ v_true[0]) < 1e-4   # m/s
-    c_err = transform.quat_to_dcm(sol.quat_bn[-1]).T @ (c_ne @ c_eb[0])
+    c_en = transform.dcm_ecef_to_ned(sol.lat_rad[-1], sol.lon_rad[-1])
+    assert np.linalg.norm(sol.vel_ned_m_s[-1] - c_en @ v_true[0]) < 1e-4   # m/s
+    c_err = transform.quat_to_dcm(sol.quat_bn[-1]).T @ (c_en @ c_be[0])
     assert np.linalg.norm(transform.quat_to_rotvec(transform.dcm_to_quat(c_err))) < 1e-9
 
 
 def test_stationary_one_hour_stays_put():
     lat, lon, h = np.deg2rad(55.75), np.deg2rad(37.6), 150.0
-    c_bn = transform.euler_to_dcm(0.02, -0.03, 2.0)
-    w_b = c_bn.T @ earth.earth_rate_ned(lat)
-    f_b = -c_bn.T @ earth.gravity_ned(lat, h)
+    c_nb = transform.euler_to_dcm(0.02, -0.03, 2.0)
+    w_b = c_nb.T @ earth.earth_rate_ned(lat)
+    f_b = -c_nb.T @ earth.gravity_ned(lat, h)
     n, dt = 720_001, 0.005
     t = np.arange(n) * dt
     sol = strapdown.integrate(strapdown.NavState(0.0, lat, lon, h, np.zeros(3),
-                                                 transform.dcm_to_quat(c_bn)),
+                                                 transform.dcm_to_quat(c_nb)),
                               t, np.tile(w_b * dt, (n, 1)), np.tile(f_b * dt, (n, 1)))
     m, rn = earth.principal_radii(lat)
     assert abs(sol.lat_rad[-1] - lat) * m < 1e-3
@@ -110,14 +110,14 @@ def test_east_gyro_bias_gives_schuler_error():
     Earth-rate coupling, with the sign that the tilt makes the unit move north... or south:
     the test states it explicitly (north error = -R eps_E (t - sin(ws t)/ws))."""
     lat, lon, h = np.deg2rad(1.0), 0.0, 0.0      # near the equator: Foucault coupling small
-    c_bn = np.eye(3)                             # body axes = NED
+    c_nb = np.eye(3)                             # body axes = NED
     eps = 0.1 * np.pi / 180 / 3600               # 0.1 deg/h about east (body y)
     w_b = earth.earth_rate_ned(lat) + np.array([0.0, eps, 0.0])
     f_b = -earth.gravity_ned(lat, h)
     n, dt = 360_001, 0.01
     t = np.arange(n) * dt
     sol = strapdown.integrate(strapdown.NavState(0.0, lat, lon, h, np.zeros(3),
-                                                 transform.dcm_to_quat(c_bn)),
+                                                 transform.dcm_to_quat(c_nb)),
                               t, np.tile(w_b * dt, (n, 1)), np.tile(f_b * dt, (n, 1)),
                               vertical="aided", aid_height_m=np.zeros(n),
                               aid_vel_down_m_s=np.zeros(n))

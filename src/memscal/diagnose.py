@@ -107,14 +107,14 @@ def _skew_rows(w: np.ndarray) -> np.ndarray:
     return a
 
 
-def lever_arm_error(rot_eb: np.ndarray, dvel_b: np.ndarray, gravity_e: np.ndarray,
+def lever_arm_error(rot_be: np.ndarray, dvel_b: np.ndarray, gravity_e: np.ndarray,
                     dt_s: np.ndarray, vel_e: np.ndarray, rate_b: np.ndarray,
                     use: np.ndarray) -> dict | None:
     """dl (MEMS axes, m), the true lever arm minus the declared one, from the velocity
     change of each keyframe interval: the MEMS's (``R_k dvel_k + g dt``, its preintegrated
     velocity increment in ECEF) against the reference's moved to the MEMS sensor with the
     declared arm; what remains is ``R_k+1 (omega_k+1 x dl) - R_k (omega_k x dl)``.
-    rot_eb (K+1, 3, 3) MEMS body to ECEF from the reference; dvel_b (K, 3); gravity_e (K, 3);
+    rot_be (K+1, 3, 3) MEMS body to ECEF from the reference; dvel_b (K, 3); gravity_e (K, 3);
     dt_s (K,); vel_e (K+1, 3) the reference velocity at the sensor; rate_b (K+1, 3) body
     rates relative to the Earth; use (K,) intervals with the reference at both ends. None
     without enough turning. ``significant``: |dl| above LEVER_ARM_MIN_M and dl beyond
@@ -123,11 +123,11 @@ def lever_arm_error(rot_eb: np.ndarray, dvel_b: np.ndarray, gravity_e: np.ndarra
     sel = use & turn
     if sel.sum() < 20:
         return None
-    r = (np.einsum("kij,kj->ki", rot_eb[:-1], dvel_b) + gravity_e * dt_s[:, None]
+    r = (np.einsum("kij,kj->ki", rot_be[:-1], dvel_b) + gravity_e * dt_s[:, None]
          - (vel_e[1:] - vel_e[:-1]))
     sk = _skew_rows(rate_b)
-    a = np.einsum("kij,kjl->kil", rot_eb[1:], sk[1:]) - np.einsum("kij,kjl->kil",
-                                                                    rot_eb[:-1], sk[:-1])
+    a = np.einsum("kij,kjl->kil", rot_be[1:], sk[1:]) - np.einsum("kij,kjl->kil",
+                                                                    rot_be[:-1], sk[:-1])
     aa, rr = a[sel].reshape(-1, 3), r[sel].reshape(-1)
     dl, *_ = np.linalg.lstsq(aa, rr, rcond=None)
     resid = rr - aa @ dl

@@ -395,13 +395,13 @@ def _prepare(log: CalibrationLog, cfg: EkfConfig) -> _Prepared:
     else:
         w_m, _, _ = _rates_at(mems.time_s, mems.dtheta_rad, tb, dt_nom)
         w_ref = w_m @ c_mount.T
-    c_bn_r = transform.quat_to_dcm(r["quat_bn"])
+    c_bn_ref = transform.quat_to_dcm(r["quat_bn"])
     w_in = earth.angular_rate_in_ned(r["lat_rad"], r["height_m"], r["vel_ned_m_s"])
-    w_nb = w_ref - np.einsum("kji,kj->ki", c_bn_r, w_in)
-    lever_n = np.einsum("kij,j->ki", c_bn_r, lever)
+    w_nb = w_ref - np.einsum("kji,kj->ki", c_bn_ref, w_in)
+    lever_n = np.einsum("kij,j->ki", c_bn_ref, lever)
     lat, lon, h = transform.ned_offset_to_geodetic(r["lat_rad"], r["lon_rad"], r["height_m"],
                                                    lever_n)
-    vel = r["vel_ned_m_s"] + np.einsum("kij,kj->ki", c_bn_r, np.cross(w_nb, lever))
+    vel = r["vel_ned_m_s"] + np.einsum("kij,kj->ki", c_bn_ref, np.cross(w_nb, lever))
     quat = transform.quat_normalize(transform.quat_mult(r["quat_bn"], q_mount))
     theta_ref = va_ref = q_change = dv_sf = None
     if mode == "imu":

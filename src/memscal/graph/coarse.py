@@ -60,13 +60,13 @@ def coarse_mounting(mems: ImuSamples, ref: ReferenceNav | None, meta: LogMetadat
         for a, b in outages(times, spacing):
             ok &= (edges[1:] <= a) | (edges[:-1] >= b)
     state = interpolate_reference(ref, edges)
-    c_nb = transform.quat_to_dcm(state["quat_bn"])                    # body -> NED
-    rel = np.einsum("kji,kjl->kil", c_nb[:-1], c_nb[1:])             # C_k^T C_k+1
+    c_bn = transform.quat_to_dcm(state["quat_bn"])                    # body -> NED
+    rel = np.einsum("kji,kjl->kil", c_bn[:-1], c_bn[1:])             # C_k^T C_k+1
     theta_ref = np.array([mt.rotation_error(np.eye(3), r) for r in rel])    # body axes
     dt = np.diff(edges)
     g_n = earth.gravity_ned(state["lat_rad"][:-1], state["height_m"][:-1])
     dv_n = np.diff(state["vel_ned_m_s"], axis=0) - g_n * dt[:, None]
-    c_mid = np.einsum("kij,kjl->kil", c_nb[:-1],
+    c_mid = np.einsum("kij,kjl->kil", c_bn[:-1],
                       np.array([mt.exp_rotation(0.5 * v) for v in theta_ref]))
     dv_ref = np.einsum("kji,kj->ki", c_mid, dv_n)                      # body axes, m/s
     w = theta_ref / dt[:, None]                                        # moved to the sensor
@@ -122,11 +122,11 @@ def coarse_biases(mems: ImuSamples, ref: ReferenceNav | None, meta: LogMetadata
         force_b = mems.dvel_m_s[k0:k1].sum(axis=0) / span
         mid = np.array([0.5 * (a + b)])
         state = interpolate_reference(problem.window(ref, a, b), mid)
-        rot_eb, _, _, c_en = problem.mems_pose_in_ecef(state, meta)
-        c_be = rot_eb[0].T
-        w_ie_b = c_be @ np.array([0.0, 0.0, earth.RATE])
+        rot_be, _, _, c_ne = problem.mems_pose_in_ecef(state, meta)
+        c_eb = rot_be[0].T
+        w_ie_b = c_eb @ np.array([0.0, 0.0, earth.RATE])
         g_n = earth.gravity_ned(state["lat_rad"], state["height_m"])[0]
-        f_b = -c_be @ (c_en[0] @ g_n)          # at rest the specific force is -g
+        f_b = -c_eb @ (c_ne[0] @ g_n)          # at rest the specific force is -g
         return {"gyro_bias_rad_s": rate_b - w_ie_b, "accel_bias_m_s2": force_b - f_b,
                 "span_s": [float(a), float(b)]}
     return None

@@ -241,11 +241,11 @@ def reference_bias_prior(accel_sigma: float, gyro_sigma: float):
         gtsam.noiseModel.Diagonal.Sigmas(np.array([accel_sigma] * 3 + [gyro_sigma] * 3)))
 
 
-def pose_prior(k: int, rot_eb, pos_e, att_cov_b, pos_cov_b):
+def pose_prior(k: int, rot_be, pos_e, att_cov_b, pos_cov_b):
     cov = np.zeros((6, 6))
     cov[:3, :3] = att_cov_b
     cov[3:, 3:] = pos_cov_b
-    return gtsam.PriorFactorPose3(X(k), gtsam.Pose3(gtsam.Rot3(rot_eb), pos_e),
+    return gtsam.PriorFactorPose3(X(k), gtsam.Pose3(gtsam.Rot3(rot_be), pos_e),
                                   gtsam.noiseModel.Gaussian.Covariance(cov))
 
 
@@ -402,14 +402,14 @@ def S(k: int) -> int:
     return gtsam.symbol("s", k)
 
 
-def standstill_pose_factor(k: int, run_start: int, c_bn, yaw_jitter_rad: float,
+def standstill_pose_factor(k: int, run_start: int, c_nb, yaw_jitter_rad: float,
                            tilt_jitter_rad: float, jitter_m: float):
     """X(k) equals the anchor S(run_start) up to white jitter: rotation about the local
     vertical ``yaw_jitter_rad``, about the horizontal axes ``tilt_jitter_rad``, position
-    ``jitter_m``. c_bn (3, 3): NED to body axes (the tangent's axes)."""
+    ``jitter_m``. c_nb (3, 3): NED to body axes (the tangent's axes)."""
     cov = np.zeros((6, 6))
-    cov[:3, :3] = c_bn @ np.diag([tilt_jitter_rad**2, tilt_jitter_rad**2,
-                                  yaw_jitter_rad**2]) @ c_bn.T
+    cov[:3, :3] = c_nb @ np.diag([tilt_jitter_rad**2, tilt_jitter_rad**2,
+                                  yaw_jitter_rad**2]) @ c_nb.T
     cov[3:, 3:] = np.eye(3) * jitter_m**2
     return gtsam.BetweenFactorPose3(S(run_start), X(k), gtsam.Pose3(),
                                     gtsam.noiseModel.Gaussian.Covariance(cov))

@@ -31,16 +31,16 @@ from memscal.nav.interpolate import interpolate_reference
 class ReferenceAtKeyframes:
     """Reference state moved to the MEMS sensor, in ECEF, with covariances.
 
-    rot_eb: (K, 3, 3) MEMS body to ECEF; pos_e: (K, 3) m; vel_e: (K, 3) m/s;
+    rot_be: (K, 3, 3) MEMS body to ECEF; pos_e: (K, 3) m; vel_e: (K, 3) m/s;
     att_cov_b: (K, 3, 3) attitude error covariance in MEMS body axes (rad^2);
     pos_cov_b: (K, 3, 3) position covariance in MEMS body axes (m^2), as gtsam's Pose3
     tangent orders them; att_cov_e, pos_cov_e: the same in ECEF axes; vel_cov_e: (K, 3, 3)
     (m/s)^2 in ECEF. All as the reference reports them (not inflated). gravity_e: (K, 3)
-    normal gravity, m/s^2, the mean over interval k (from keyframe k to k+1). c_en: (K, 3, 3)
+    normal gravity, m/s^2, the mean over interval k (from keyframe k to k+1). c_ne: (K, 3, 3)
     NED to ECEF at the reference position.
     """
 
-    rot_eb: np.ndarray
+    rot_be: np.ndarray
     pos_e: np.ndarray
     vel_e: np.ndarray
     att_cov_b: np.ndarray
@@ -49,7 +49,7 @@ class ReferenceAtKeyframes:
     gravity_e: np.ndarray
     att_cov_e: np.ndarray
     pos_cov_e: np.ndarray
-    c_en: np.ndarray
+    c_ne: np.ndarray
 
 
 def fill_outages(ref: ReferenceNav, spacing_s: float, imus: list[tuple[ImuSamples, bool]],
@@ -117,15 +117,15 @@ def fill_outages(ref: ReferenceNav, spacing_s: float, imus: list[tuple[ImuSample
 def mems_pose_in_ecef(state: dict[str, np.ndarray], meta: LogMetadata):
     """MEMS sensor attitude (body to ECEF), position and velocity (ECEF) from the reference
     state dict (lat_rad, lon_rad, height_m, vel_ned_m_s, quat_bn)."""
-    c_en = np.swapaxes(transform.dcm_ecef_to_ned(state["lat_rad"], state["lon_rad"]), -1, -2)
-    c_nb_ref = transform.quat_to_dcm(state["quat_bn"])
+    c_ne = np.swapaxes(transform.dcm_ecef_to_ned(state["lat_rad"], state["lon_rad"]), -1, -2)
+    c_bn_ref = transform.quat_to_dcm(state["quat_bn"])
     c_mount = transform.euler_to_dcm(*meta.mounting_rpy_rad)      # MEMS -> reference body
-    rot_eb = c_en @ c_nb_ref @ c_mount
+    rot_be = c_ne @ c_bn_ref @ c_mount
     pos_ref = transform.geodetic_to_ecef(state["lat_rad"], state["lon_rad"], state["height_m"])
-    lever_e = np.einsum("kij,kj->ki", c_en @ c_nb_ref, np.broadcast_to(meta.lever_arm_m,
+    lever_e = np.einsum("kij,kj->ki", c_ne @ c_bn_ref, np.broadcast_to(meta.lever_arm_m,
                                                                         pos_ref.shape))
-    vel_e = np.einsum("kij,kj->ki", c_en, state["vel_ned_m_s"])
-    return rot_eb, pos_ref + lever_e, vel_e, c_en
+    vel_e = np.einsum("kij,kj->ki", c_ne, state["vel_ned_m_s"])
+    return rot_be, pos_ref + lever_e, vel_e, c_ne
 
 
 def _ned_cov(sig: np.ndarray | None, default, n: int) -> np.ndarray:
@@ -147,7 +147,7 @@ def reference_at_keyframes(ref: ReferenceNav, meta: LogMetadata, times: np.ndarr
     relative to Earth, rad/s, for the lever-arm velocity ``omega x l``."""
     ref = window(ref, times[0], times[-1])
     state = interpolate_reference(ref, times)
-    rot_eb, pos_e, vel_e, c_en = mems_pose_in_ecef(state, meta)
+    rot_be, pos_e, vel_e, c_ne = mems_pose_in_ecef(state, meta)
     n = times.size
 
     def at(sig):
@@ -159,23 +159,23 @@ def reference_at_keyframes(ref: ReferenceNav, meta: LogMetadata, times: np.ndarr
     vel_ned = _ned_cov(at(ref.vel_sigma_m_s), cfg.default_vel_sigma_m_s, n)
     # roll/pitch/heading sigmas, used as small-angle errors about N, E, D
     att_ned = _ned_cov(at(ref.att_sigma_rad), cfg.default_att_sigma_rad, n)
-    c_be = np.swapaxes(rot_eb, -1, -2)
-    to_b = c_be @ c_en
+    c_eb = np.swapaxes(rot_be, -1, -2)
+    to_b = c_eb @ c_ne
     att_cov_b = to_b @ att_ned @ np.swapaxes(to_b, -1, -2)
     pos_cov_b = to_b @ pos_ned @ np.swapaxes(to_b, -1, -2)
-    vel_cov_e = c_en @ vel_ned @ np.swapaxes(c_en, -1, -2)
-    att_cov_e = c_en @ att_ned @ np.swapaxes(c_en, -1, -2)
-    pos_cov_e = c_en @ pos_ned @ np.swapaxes(c_en, -1, -2)
+    vel_cov_e = c_ne @ vel_ned @ np.swapaxes(c_ne, -1, -2)
+    att_cov_e = c_ne @ att_ned @ np.swapaxes(c_ne, -1, -2)
+    pos_cov_e = c_ne @ pos_ned @ np.swapaxes(c_ne, -1, -2)
     if rate_b is not None and np.any(meta.lever_arm_m != 0.0):
         arm_mems = transform.euler_to_dcm(*meta.mounting_rpy_rad).T @ meta.lever_arm_m
-        vel_e = vel_e + np.einsum("kij,kj->ki", rot_eb, np.cross(rate_b, arm_mems))
+        vel_e = vel_e + np.einsum("kij,kj->ki", rot_be, np.cross(rate_b, arm_mems))
     g_ned = earth.gravity_ned(state["lat_rad"], state["height_m"])
-    g_e = np.einsum("kij,kj->ki", c_en, g_ned)
+    g_e = np.einsum("kij,kj->ki", c_ne, g_ned)
     # the preintegration of interval k uses the mean of the gravity at its two ends: the
     # gravity vector turns by v/R (3e-6 rad/s at 20 m/s) as the car moves over the Earth
     g_e[:-1] = 0.5 * (g_e[:-1] + g_e[1:])
-    return ReferenceAtKeyframes(rot_eb, pos_e, vel_e, att_cov_b, pos_cov_b, vel_cov_e, g_e,
-                                att_cov_e, pos_cov_e, c_en)
+    return ReferenceAtKeyframes(rot_be, pos_e, vel_e, att_cov_b, pos_cov_b, vel_cov_e, g_e,
+                                att_cov_e, pos_cov_e, c_ne)
 
 
 def rotation_in_window(imu: ImuSamples, ref: ReferenceNav, meta: LogMetadata,
@@ -235,13 +235,13 @@ def at_rest(ref: ReferenceNav, times: np.ndarray, speed_m_s: float, margin_s: fl
 @dataclass
 class AttitudeErrors:
     """The reference's attitude error at keyframe times as estimated by the smoother,
-    ``eps_n`` (K, 3) rad: a rotation of its NED frame, C_nb_ref = Exp(eps_n) C_nb."""
+    ``eps_n`` (K, 3) rad: a rotation of its NED frame, C_bn_ref = Exp(eps_n) C_bn."""
 
     time_s: np.ndarray
     eps_n: np.ndarray
 
     def rotate(self, time_s: np.ndarray, v_n: np.ndarray) -> np.ndarray:
-        """NED vectors v_n (M, 3) at ``time_s`` such that C_nb_ref^T of them is C_nb^T v_n:
+        """NED vectors v_n (M, 3) at ``time_s`` such that C_bn_ref^T of them is C_bn^T v_n:
         Exp(eps) v ~ v + eps x v (eps interpolated linearly; eps^2 ~ 4e-8 neglected)."""
         eps = np.stack([np.interp(time_s, self.time_s, self.eps_n[:, j]) for j in range(3)],
                        axis=-1)
@@ -258,13 +258,13 @@ def earth_terms_in_body(ref: ReferenceNav, meta: LogMetadata, mems_time_s: np.nd
     of 2e-4 rad turns 1.5e-8 rad/s (0.003 deg/h) of Earth rate into the wrong axis."""
     ref = window(ref, mems_time_s[0], mems_time_s[-1])
     c_mount = transform.euler_to_dcm(*meta.mounting_rpy_rad)
-    c_nb = transform.quat_to_dcm(ref.quat_bn) @ c_mount              # MEMS body -> NED
+    c_bn = transform.quat_to_dcm(ref.quat_bn) @ c_mount              # MEMS body -> NED
     w_ie = earth.earth_rate_ned(ref.lat_rad)
     cor = 2.0 * np.cross(w_ie, ref.vel_ned_m_s)
     if att_err is not None:
         w_ie, cor = att_err.rotate(ref.time_s, w_ie), att_err.rotate(ref.time_s, cor)
-    we_ref = np.einsum("kji,kj->ki", c_nb, w_ie)
-    ac_ref = np.einsum("kji,kj->ki", c_nb, cor)
+    we_ref = np.einsum("kji,kj->ki", c_bn, w_ie)
+    ac_ref = np.einsum("kji,kj->ki", c_bn, cor)
     t_ref = ref.time_s
     we_b = np.stack([np.interp(mems_time_s, t_ref, we_ref[:, j]) for j in range(3)], -1)
     ac_b = np.stack([np.interp(mems_time_s, t_ref, ac_ref[:, j]) for j in range(3)], -1)

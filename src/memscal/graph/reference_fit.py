@@ -149,7 +149,7 @@ def reference_errors(est: gtsam.Values, m: dict) -> dict[str, np.ndarray]:
     att, pos, vel = (np.zeros((ks.size, 3)) for _ in range(3))
     for i, k in enumerate(ks):
         pose = est.atPose3(fx.X(int(k)))
-        att[i] = gtsam.Rot3.Logmap(gtsam.Rot3(refk.rot_eb[k] @ pose.rotation().matrix().T))
+        att[i] = gtsam.Rot3.Logmap(gtsam.Rot3(refk.rot_be[k] @ pose.rotation().matrix().T))
         pos[i] = refk.pos_e[k] - pose.translation()
         vel[i] = refk.vel_e[k] - est.atVector(fx.V(int(k)))
     return _normalized(refk, ks, {"att": att, "pos": pos, "vel": vel})
@@ -240,13 +240,13 @@ def _sample_errors(sample: gtsam.VectorValues, est: gtsam.Values, m: dict
 
 def _normalized(refk, ks: np.ndarray, errs_e: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """ECEF errors at keyframes ks to NED, divided by the reported sigma per axis."""
-    c_en = refk.c_en[ks]
-    c_ne = np.swapaxes(c_en, -1, -2)
+    c_ne = refk.c_ne[ks]
+    c_en = np.swapaxes(c_ne, -1, -2)
     covs = {"att": refk.att_cov_e, "pos": refk.pos_cov_e, "vel": refk.vel_cov_e}
     out = {}
     for f, e in errs_e.items():
-        ned = c_ne @ covs[f][ks] @ c_en
-        out[f] = np.einsum("kji,kj->ki", c_en, e) / np.sqrt(np.einsum("kii->ki", ned))
+        ned = c_en @ covs[f][ks] @ c_ne
+        out[f] = np.einsum("kji,kj->ki", c_ne, e) / np.sqrt(np.einsum("kii->ki", ned))
     return out
 
 

@@ -206,7 +206,7 @@ def lever_arm_fit(meta, m: dict) -> dict | None:
     its covariance also in reference body axes (``error_reference_axes_m``,
     ``covariance_reference_axes_m2``)."""
     refk, on_ref = m["ref"], np.asarray(m["on_ref"], bool)
-    lever = diagnose.lever_arm_error(refk.rot_eb, m["dvel"], refk.gravity_e[:-1], m["dt"],
+    lever = diagnose.lever_arm_error(refk.rot_be, m["dvel"], refk.gravity_e[:-1], m["dt"],
                                      refk.vel_e, m["rate_b"], on_ref[:-1] & on_ref[1:])
     if lever is not None:
         c_mount = transform.euler_to_dcm(*meta.mounting_rpy_rad)
@@ -278,9 +278,9 @@ def _diagnostics(smoother, m: dict, c: np.ndarray, prior_mean: np.ndarray,
     reference's rotations, the lever-arm pattern in the velocity residuals, coefficients far
     from their prior."""
     refk, on_ref = m["ref"], np.asarray(m["on_ref"], bool)
-    n = refk.rot_eb.shape[0]
+    n = refk.rot_be.shape[0]
     both = on_ref[:-1] & on_ref[1:]
-    theta_ref = np.array([gtsam.Rot3.Logmap(gtsam.Rot3(refk.rot_eb[k].T @ refk.rot_eb[k + 1]))
+    theta_ref = np.array([gtsam.Rot3.Logmap(gtsam.Rot3(refk.rot_be[k].T @ refk.rot_be[k + 1]))
                           for k in range(n - 1)])
     # the raw MEMS rotations (the estimate may have absorbed part of a wrong mapping)
     cs = np.cumsum(m["split"].dtheta_rad, axis=0)

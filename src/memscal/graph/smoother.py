@@ -478,7 +478,7 @@ class Smoother:
         for j in range(start, n_kf):
             k = lo + j
             if init is None:
-                values.insert(fx.X(k), gtsam.Pose3(gtsam.Rot3(refk.rot_eb[j]), refk.pos_e[j]))
+                values.insert(fx.X(k), gtsam.Pose3(gtsam.Rot3(refk.rot_be[j]), refk.pos_e[j]))
                 values.insert(fx.V(k), refk.vel_e[j])
         if cfg.reference_error_model == "augmented":
             self._augmented_reference_factors(lo, start, n_kf, m, first, values, add)
@@ -546,8 +546,8 @@ class Smoother:
                 # derived from the reference attitude and velocity: relative error of a
                 # Gauss-Markov error with correlation time tau over dt (the covariances
                 # at hand are inflated by tau / keyframe_dt)
-                add(fx.relative_pose_factor(k, refk.rot_eb[j], refk.pos_e[j],
-                                            refk.rot_eb[j + 1], refk.pos_e[j + 1],
+                add(fx.relative_pose_factor(k, refk.rot_be[j], refk.pos_e[j],
+                                            refk.rot_be[j + 1], refk.pos_e[j + 1],
                                             refk.att_cov_b[j] * rel(cfg.reference_att_tau_s, dt)
                                             + np.eye(3) * 1e-14,
                                             refk.pos_cov_b[j] * rel(cfg.reference_pos_tau_s, dt)
@@ -607,8 +607,8 @@ class Smoother:
             if use_att or cfg.use_position:
                 key = fx.X(k)
                 xhat = (values.atPose3(key) if values.exists(key) else
-                        gtsam.Pose3(gtsam.Rot3(refk.rot_eb[j]), refk.pos_e[j]))
-                add(fx.reference_pose_observation(k, xhat, refk.rot_eb[j], refk.pos_e[j],
+                        gtsam.Pose3(gtsam.Rot3(refk.rot_be[j]), refk.pos_e[j]))
+                add(fx.reference_pose_observation(k, xhat, refk.rot_be[j], refk.pos_e[j],
                                                   white.get("att", eye), white.get("pos", eye),
                                                   use_att, cfg.use_position),
                     "reference_pose")
@@ -633,7 +633,7 @@ class Smoother:
             self._prev_ref = None
         prev = self._prev_ref
         js = [j for j in range(start, n_kf) if m["on_ref"][j]]
-        heres = [{"k": lo + j, "t": float(m["times"][j]), "rot": refk.rot_eb[j],
+        heres = [{"k": lo + j, "t": float(m["times"][j]), "rot": refk.rot_be[j],
                   "pos": refk.pos_e[j], "vel": refk.vel_e[j]} for j in js]
         prevs = [prev, *heres[:-1]]
         steps = [i for i, p in enumerate(prevs[:len(heres)]) if gm_ref and p is not None]
@@ -676,7 +676,7 @@ class Smoother:
                 if use_att or cfg.use_position:
                     att = refk.att_cov_b[j] * f_att if use_att else np.eye(3) * 1e4
                     pos = refk.pos_cov_b[j] * f_pos if cfg.use_position else np.eye(3) * 1e12
-                    add(fx.pose_prior(k, refk.rot_eb[j], refk.pos_e[j], att, pos),
+                    add(fx.pose_prior(k, refk.rot_be[j], refk.pos_e[j], att, pos),
                         "reference_pose")
                 if cfg.use_velocity:
                     add(fx.velocity_prior(k, refk.vel_e[j], refk.vel_cov_e[j] * f_vel),
@@ -702,10 +702,10 @@ class Smoother:
             run = self._run_of.get(k - 1, k)
             self._run_of[k] = run
             if run == k and not values.exists(fx.S(k)):
-                values.insert(fx.S(k), gtsam.Pose3(gtsam.Rot3(refk.rot_eb[j]), refk.pos_e[j]))
-            c_bn = refk.rot_eb[j].T @ refk.c_en[j]
+                values.insert(fx.S(k), gtsam.Pose3(gtsam.Rot3(refk.rot_be[j]), refk.pos_e[j]))
+            c_nb = refk.rot_be[j].T @ refk.c_ne[j]
             self._standstill_factors.setdefault(run, []).extend([
-                add(fx.standstill_pose_factor(k, run, c_bn, cfg.standstill_yaw_jitter_rad,
+                add(fx.standstill_pose_factor(k, run, c_nb, cfg.standstill_yaw_jitter_rad,
                                               cfg.standstill_tilt_jitter_rad,
                                               cfg.standstill_position_jitter_m), "standstill"),
                 add(fx.standstill_velocity_factor(k, cfg.standstill_velocity_sigma_m_s),
@@ -847,9 +847,9 @@ class Smoother:
         for k in range(kf.size):
             if est.exists(fx.X(k)):
                 r = est.atPose3(fx.X(k)).rotation().matrix()
-                eps[k] = gtsam.Rot3.Logmap(gtsam.Rot3(refk.rot_eb[k] @ r.T))
+                eps[k] = gtsam.Rot3.Logmap(gtsam.Rot3(refk.rot_be[k] @ r.T))
         return problem.AttitudeErrors(kf.time_s.copy(),
-                                      np.einsum("kji,kj->ki", refk.c_en, eps))
+                                      np.einsum("kji,kj->ki", refk.c_ne, eps))
 
     def _drift_model(self) -> dict:
         """The MEMS drift model in use: Gauss-Markov sigma (accel m/s^2, gyro rad/s) and tau

@@ -2,6 +2,9 @@
 vectors, and geodetic/ECEF/NED conversions. Vectorized over leading array dimensions.
 
 Conventions:
+- Names of rotations read from-to, everywhere in memscal: ``c_bn`` / ``quat_bn`` take body
+  vectors to NED (``v_n = c_bn v_b``), ``c_ne`` NED to ECEF, ``rot_be`` (a gtsam Rot3) body
+  to ECEF; a suffix ``_ref`` marks the reference's body where the MEMS body is meant too.
 - Quaternions are scalar first ``[w, x, y, z]``; ``quat_bn`` rotates body(FRD) vectors into
   NED: ``v_n = q * v_b * conj(q)`` and ``dcm_from_quat(q_bn) = C_bn`` with ``v_n = C_bn v_b``.
 - Euler angles are roll, pitch, yaw (heading) in rad, the aerospace Z-Y-X sequence:
