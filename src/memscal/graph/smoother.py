@@ -1050,6 +1050,7 @@ class Smoother:
         converged = True
         self.drift_rounds: list[dict] = []
         drift_assumed = self._drift_model()
+        before = None
         for rnd in range(rounds + 1):
             est, cov_of, graph, kinds, m, lin, c_lin = self._relinearize(
                 est, lin, c_lin, sigma, history, rnd)
@@ -1057,9 +1058,20 @@ class Smoother:
                 why = self._contradicted(graph, est, kinds)
                 if self.cfg.adapt_reference_errors == "auto" and why is None:
                     adapt = False
-            if rnd == rounds or not (adapt or adapt_drift or adapt_noise):
-                converged = rnd < rounds or rounds == 0
+            if not (adapt or adapt_drift or adapt_noise):
                 break
+            after = (c_lin[:fx.CAL_DIM], np.sqrt(np.diag(cov_of(fx.C_KEY)))[:fx.CAL_DIM])
+            if before is not None:
+                shift, change = _result_change(before, after)
+                if self.reference_rounds:
+                    self.reference_rounds[-1].update(result_shift_sigma=shift,
+                                                     result_sigma_change=change)
+                if shift < SETTLED_SHIFT_SIGMA and change < SETTLED_SIGMA_CHANGE:
+                    break    # the model still moves, but no longer what it determines
+            if rnd == rounds:
+                converged = False
+                break
+            before = after
             draws, how = reference_fit.draw_posterior(graph, est, cov_of, rng)
             moved = 0.0
             if adapt:
@@ -1110,6 +1122,22 @@ class Smoother:
         rb_cov = cov_of(fx.RB_KEY) if est.exists(fx.RB_KEY) else None
         self.timings["final"] = time.perf_counter() - t0
         return CalibrationResult.build(self, est, cov, graph, kinds, m, lin, history, rb_cov)
+
+
+#: An adaptation round whose re-solve moves no calibration estimate by more than this many
+#: sigmas, and no sigma by more than this fraction, ends the adaptation: a weakly determined
+#: part of the model (a slow correlation time) may still move, but the result no longer does.
+SETTLED_SHIFT_SIGMA = 0.1
+SETTLED_SIGMA_CHANGE = 0.05
+
+
+def _result_change(before: tuple[np.ndarray, np.ndarray],
+                   after: tuple[np.ndarray, np.ndarray]) -> tuple[float, float]:
+    """Between two rounds' (estimate, sigma) of the calibration: the largest shift of an
+    estimate in its sigmas and the largest relative change of a sigma."""
+    (c0, s0), (c1, s1) = before, after
+    return (float(np.max(np.abs(c1 - c0) / np.maximum(s1, 1e-300))),
+            float(np.max(np.abs(s1 / np.maximum(s0, 1e-300) - 1.0))))
 
 
 def solve_batch_lm(log: CalibrationLog, config: SmootherConfig | None = None,
