@@ -151,3 +151,15 @@ def test_drift_model_from_the_log_when_the_prior_has_none():
     kept = calibrate(simulate_independent(IndependentConfig(
         seed=2, driving_s=300.0, stationary_s=60.0)).log, SmootherConfig(adapt_drift=True))
     assert kept.report["drift_model"]["adapted"] is False
+
+
+def test_result_change_between_rounds():
+    """The settling test of the adaptation: the shift of an estimate in its (new) sigmas and
+    the relative change of a sigma, each the largest over the elements."""
+    from memscal.graph.smoother import _result_change
+
+    before = (np.array([1.0, 2.0]), np.array([0.5, 1.0]))
+    after = (np.array([1.1, 2.0]), np.array([0.5, 1.2]))
+    shift, change = _result_change(before, after)
+    assert shift == pytest.approx(0.2)
+    assert change == pytest.approx(0.2)
