@@ -66,12 +66,14 @@ class EkfConfig:
     four observation types; ``reference_increments`` is "auto" (reference IMU if the log has
     one), "imu" or "derived"; ``gate_sigma`` is the innovation gate of every scalar.
 
-    Reference error model: its position, velocity and attitude errors are first-order
-    Gauss-Markov with the log's reported sigmas (else ``default_ref_*``) and correlation
-    times ``ref_*_tau_s``; ``*_floor`` is an additional white part of each observation. The
-    reference IMU has a constant bias (prior sigma ``ref_*_bias_sigma``) and white noise
-    (``ref_gyro_arw`` rad/sqrt(s), ``ref_accel_vrw`` m/s/sqrt(s)). The defaults are
-    memscal.reference_model's, shared with the smoother.
+    Reference error model (``reference``, a memscal.reference_model.ReferenceErrorModel,
+    the type and defaults the smoother shares): its position, velocity and attitude errors
+    are first-order Gauss-Markov with the log's reported sigmas (else each family's
+    ``default_sigma``) and correlation times ``tau_s``; the position and velocity ``floor``
+    is an additional white part of each observation (the filter uses the Gauss-Markov part
+    at scale 1 and no white scale: the smoother's adaptation fits those). The reference IMU
+    has a constant bias (prior sigmas ``gyro_bias_sigma_rad_s``, ``accel_bias_sigma_m_s2``)
+    and white noise (``gyro_noise_rad_sqrt_s``, ``accel_noise_m_s_sqrt_s``).
 
     Prior of the MEMS unit when neither the log metadata nor a factory file gives it:
     ``default_*`` values (a raw industrial MEMS unit).
@@ -87,22 +89,11 @@ class EkfConfig:
     gate_sigma: float = 5.0
     start_s: float | None = None
     end_s: float | None = None
-    # reference INS/GNSS output errors
-    ref_pos_tau_s: float = REF.POS_TAU_S
-    ref_vel_tau_s: float = REF.VEL_TAU_S
-    ref_att_tau_s: float = REF.ATT_TAU_S
-    default_ref_pos_sigma_m: tuple[float, float, float] = REF.POS_SIGMA_M
-    default_ref_vel_sigma_m_s: tuple[float, float, float] = REF.VEL_SIGMA_M_S
-    default_ref_att_sigma_rad: tuple[float, float, float] = REF.ATT_SIGMA_RAD
-    pos_floor_m: float = REF.POS_FLOOR_M
-    vel_floor_m_s: float = REF.VEL_FLOOR_M_S
+    # the reference INS/GNSS and its IMU (navigation grade, BINS-500NS class)
+    reference: REF.ReferenceErrorModel = field(default_factory=REF.ReferenceErrorModel)
+    # white floors of the increment observations
     theta_floor_rad: float = 1e-7
     va_floor_m_s: float = 1e-5
-    # reference IMU (navigation grade, BINS-500NS class)
-    ref_gyro_bias_sigma_rad_s: float = REF.GYRO_BIAS_SIGMA_RAD_S
-    ref_gyro_arw: float = REF.GYRO_ARW_RAD_SQRT_S
-    ref_accel_bias_sigma_m_s2: float = REF.ACCEL_BIAS_SIGMA_M_S2
-    ref_accel_vrw: float = REF.ACCEL_VRW_M_S_SQRT_S
     # MEMS prior defaults (no factory information, no known IMU model): a unit nobody
     # describes, memscal.imu_models.UNKNOWN (the smoother's defaults)
     default_gyro_bias_sigma_rad_s: float = UNKNOWN.gyro.bias_sigma
@@ -379,9 +370,9 @@ def _prepare(log: CalibrationLog, cfg: EkfConfig) -> _Prepared:
     ref_ok = epochs.on_reference
     ref_imu_ok = np.ones(tb.size, bool)
     defaults = []
-    pos_s, d1 = _sigma_at(ref.pos_sigma_m, cfg.default_ref_pos_sigma_m, ref.time_s, tb)
-    vel_s, d2 = _sigma_at(ref.vel_sigma_m_s, cfg.default_ref_vel_sigma_m_s, ref.time_s, tb)
-    att_s, d3 = _sigma_at(ref.att_sigma_rad, cfg.default_ref_att_sigma_rad, ref.time_s, tb)
+    pos_s, d1 = _sigma_at(ref.pos_sigma_m, cfg.reference.pos.default_sigma, ref.time_s, tb)
+    vel_s, d2 = _sigma_at(ref.vel_sigma_m_s, cfg.reference.vel.default_sigma, ref.time_s, tb)
+    att_s, d3 = _sigma_at(ref.att_sigma_rad, cfg.reference.att.default_sigma, ref.time_s, tb)
     defaults += [n for n, d in (("ref.pos_sigma", d1), ("ref.vel_sigma", d2),
                                 ("ref.att_sigma", d3)) if d]
     q_mount = transform.euler_to_quat(*meta.mounting_rpy_rad)
@@ -560,8 +551,8 @@ def _filter_pass(log: CalibrationLog, cfg: EkfConfig, factory: CoefficientSet | 
     fallback = np.concatenate([np.full(3, 1e-6), np.full(9, 1e-4), np.full(3, 1e-3),
                                np.full(9, 1e-4)])
     scale[M.CAL] = np.where(prior.sigma > 0, prior.sigma, fallback)
-    scale[M.REF_BG] = max(cfg.ref_gyro_bias_sigma_rad_s, 1e-9)
-    scale[M.REF_BA] = max(cfg.ref_accel_bias_sigma_m_s2, 1e-7)
+    scale[M.REF_BG] = max(cfg.reference.gyro_bias_sigma_rad_s, 1e-9)
+    scale[M.REF_BA] = max(cfg.reference.accel_bias_sigma_m_s2, 1e-7)
     scale[M.REF_DP] = 1.0
     scale[M.REF_DV] = 1e-2
     scale[M.REF_DATT] = 1e-4
@@ -592,8 +583,8 @@ def _filter_pass(log: CalibrationLog, cfg: EkfConfig, factory: CoefficientSet | 
     p0[M.BG_GM, M.BG_GM] = np.diag(noise.gyro_gm_sigma**2)
     p0[M.BA_GM, M.BA_GM] = np.diag(noise.accel_gm_sigma**2)
     p0[M.CAL, M.CAL] = np.diag(prior.sigma**2)
-    p0[M.REF_BG, M.REF_BG] = np.eye(3) * cfg.ref_gyro_bias_sigma_rad_s**2
-    p0[M.REF_BA, M.REF_BA] = np.eye(3) * cfg.ref_accel_bias_sigma_m_s2**2
+    p0[M.REF_BG, M.REF_BG] = np.eye(3) * cfg.reference.gyro_bias_sigma_rad_s**2
+    p0[M.REF_BA, M.REF_BA] = np.eye(3) * cfg.reference.accel_bias_sigma_m_s2**2
     p0[M.TAU, M.TAU] = tau_sigma**2
     s_perm = scale[:n_s]
     P = p0 * np.outer(inv_scale[:n_s], inv_scale[:n_s])
@@ -645,9 +636,9 @@ def _filter_pass(log: CalibrationLog, cfg: EkfConfig, factory: CoefficientSet | 
                                    sol.height_m, sol.vel_ned_m_s)
         a_nav, b_nav, qy, sums = M.interval_transition(kin, noise, cfg.substeps)
         # 2. covariance propagation (scaled)
-        phi_p = np.exp(-dt_i / cfg.ref_pos_tau_s)
-        phi_v = np.exp(-dt_i / cfg.ref_vel_tau_s)
-        phi_att = np.exp(-dt_i / cfg.ref_att_tau_s)
+        phi_p = np.exp(-dt_i / cfg.reference.pos.tau_s)
+        phi_v = np.exp(-dt_i / cfg.reference.vel.tau_s)
+        phi_att = np.exp(-dt_i / cfg.reference.att.tau_s)
         phi = np.eye(n_s)
         phi[M.NAV, M.NAV] = a_nav
         phi[M.NAV, M.CAL] = b_nav
@@ -712,12 +703,12 @@ def _filter_pass(log: CalibrationLog, cfg: EkfConfig, factory: CoefficientSet | 
             hm = np.zeros((3, n_a))
             hm[:, M.DP] = eye3
             hm[:, M.REF_DP] = -eye3
-            obs.append(("position", z, hm, np.full(3, cfg.pos_floor_m**2)))
+            obs.append(("position", z, hm, np.full(3, cfg.reference.pos.floor**2)))
         if use["velocity"] and ref_ok:
             hm = np.zeros((3, n_a))
             hm[:, M.DV] = eye3
             hm[:, M.REF_DV] = -eye3
-            obs.append(("velocity", v_e - prep.vel[i], hm, np.full(3, cfg.vel_floor_m_s**2)))
+            obs.append(("velocity", v_e - prep.vel[i], hm, np.full(3, cfg.reference.vel.floor**2)))
         gmf_g = (np.expm1(noise.gyro_gm_a * dt_i) / (noise.gyro_gm_a * dt_i)) * dt_i
         gmf_a = (np.expm1(noise.accel_gm_a * dt_i) / (noise.accel_gm_a * dt_i)) * dt_i
         inc_ref_ok = bool(prep.ref_imu_ok[i]) if prep.mode == "imu" else bool(
@@ -735,7 +726,7 @@ def _filter_pass(log: CalibrationLog, cfg: EkfConfig, factory: CoefficientSet | 
                 hm[:, M.KG] = np.kron(eye3, th_m[None, :])
                 hm[:, M.NU_G] = eye3
                 hm[:, M.REF_BG] = -c_mount.T * dt_i
-                r = cfg.ref_gyro_arw**2 * dt_i + cfg.theta_floor_rad**2
+                r = cfg.reference.gyro_noise_rad_sqrt_s**2 * dt_i + cfg.theta_floor_rad**2
                 obs.append(("theta", th_m - prep.theta_ref[i], hm, np.full(3, r)))
             if use["va"]:
                 va_m = cdv[1:].sum(axis=0)
@@ -745,7 +736,7 @@ def _filter_pass(log: CalibrationLog, cfg: EkfConfig, factory: CoefficientSet | 
                 hm[:, M.KA] = np.kron(eye3, va_m[None, :])
                 hm[:, M.NU_A] = eye3
                 hm[:, M.REF_BA] = -c_mount.T * dt_i
-                r = cfg.ref_accel_vrw**2 * dt_i + cfg.va_floor_m_s**2
+                r = cfg.reference.accel_noise_m_s_sqrt_s**2 * dt_i + cfg.va_floor_m_s**2
                 obs.append(("va", va_m - prep.va_ref[i], hm, np.full(3, r)))
         else:
             c_nb = sums["c_end"].T

@@ -42,9 +42,11 @@ class SmootherConfig:
     moved 0.049 sigma and the next 5e-5 sigma, on a 12-minute one 0.10 and 2e-4 sigma; a
     pass that moved 0.3 sigma leaves its result ~0.002 sigma from the fixed point.
 
-    Reference factors: the reference's errors are first-order Gauss-Markov with its reported
-    sigmas (else the ``default_*`` values) and correlation times ``reference_pos/vel/att_
-    tau_s`` (defaults: memscal.reference_model, shared with the filter).
+    Reference factors: the reference's errors are ``reference``, a memscal.reference_model.
+    ReferenceErrorModel (the type and defaults the filter shares): per family first-order
+    Gauss-Markov with its reported sigmas (else the family's ``default_sigma``) times
+    ``gm_scale``, correlation time ``tau_s``, plus white parts (``white_scale`` of the
+    sigmas, ``floor``); the reference IMU's noise and bias sigmas.
     ``reference_error_model="gauss_markov"`` decorrelates them exactly by differencing
     consecutive keyframes; ``"inflated"`` instead treats them as
     independent per keyframe with sigma inflated by sqrt(tau / keyframe_dt_s), which loses
@@ -110,18 +112,10 @@ class SmootherConfig:
     estimate_time_offset: bool = True
     time_offset_sigma_s: float = REF.MEMS_TIME_OFFSET_SIGMA_S
     reference_error_model: str = "gauss_markov"
-    reference_pos_tau_s: float = REF.POS_TAU_S
-    reference_vel_tau_s: float = REF.VEL_TAU_S
-    reference_att_tau_s: float = REF.ATT_TAU_S
-    # the reported (or default) sigmas times these are the Gauss-Markov part; times the
-    # white scales the white part (memscal.graph.reference_fit sets both from the residuals
-    # when ``adapt_reference_errors``; a tau <= 1 ms makes a family's factors absolute)
-    reference_att_sigma_scale: float = 1.0
-    reference_pos_sigma_scale: float = 1.0
-    reference_vel_sigma_scale: float = 1.0
-    reference_att_white_scale: float = 0.0
-    reference_pos_white_scale: float = 0.0
-    reference_vel_white_scale: float = 0.0
+    # the reference's error model (memscal.graph.reference_fit sets its families' scales and
+    # taus from the residuals when ``adapt_reference_errors``; a tau <= 1 ms makes a family's
+    # factors absolute)
+    reference: REF.ReferenceErrorModel = field(default_factory=REF.ReferenceErrorModel)
     adapt_reference_errors: bool | str = "auto"
     adapt_rounds: int = 4
     # the MEMS drift's Gauss-Markov sigma and tau fitted the same way where the prior's drift
@@ -133,19 +127,6 @@ class SmootherConfig:
     # the factory document nor a standstill of the log gave them (memscal.noise.auto found
     # no static span): the configuration's defaults are guesses
     adapt_noise: bool = True
-    # white parts of the reference errors (rounding, interpolation, time tagging)
-    reference_att_floor_rad: float = 1e-6
-    reference_pos_floor_m: float = REF.POS_FLOOR_M
-    reference_vel_floor_m_s: float = REF.VEL_FLOOR_M_S
-    default_pos_sigma_m: tuple[float, float, float] = REF.POS_SIGMA_M
-    default_vel_sigma_m_s: tuple[float, float, float] = REF.VEL_SIGMA_M_S
-    default_att_sigma_rad: tuple[float, float, float] = REF.ATT_SIGMA_RAD
-    # reference IMU noise (navigation grade) used in the increment factors
-    reference_gyro_noise_rad_sqrt_s: float = REF.GYRO_ARW_RAD_SQRT_S
-    reference_accel_noise_m_s_sqrt_s: float = REF.ACCEL_VRW_M_S_SQRT_S
-    # the reference IMU's constant biases are estimated with these prior sigmas
-    reference_gyro_bias_sigma_rad_s: float = REF.GYRO_BIAS_SIGMA_RAD_S
-    reference_accel_bias_sigma_m_s2: float = REF.ACCEL_BIAS_SIGMA_M_S2
     # standstill detection (reference speed and turn) and the standstill model
     standstill_speed_m_s: float = 0.05
     standstill_margin_s: float = 2.0

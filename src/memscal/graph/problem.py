@@ -155,10 +155,10 @@ def reference_at_keyframes(ref: ReferenceNav, meta: LogMetadata, times: np.ndarr
             return None
         return np.stack([np.interp(times, ref.time_s, sig[:, j]) for j in range(3)], axis=-1)
 
-    pos_ned = _ned_cov(at(ref.pos_sigma_m), cfg.default_pos_sigma_m, n)
-    vel_ned = _ned_cov(at(ref.vel_sigma_m_s), cfg.default_vel_sigma_m_s, n)
+    pos_ned = _ned_cov(at(ref.pos_sigma_m), cfg.reference.pos.default_sigma, n)
+    vel_ned = _ned_cov(at(ref.vel_sigma_m_s), cfg.reference.vel.default_sigma, n)
     # roll/pitch/heading sigmas, used as small-angle errors about N, E, D
-    att_ned = _ned_cov(at(ref.att_sigma_rad), cfg.default_att_sigma_rad, n)
+    att_ned = _ned_cov(at(ref.att_sigma_rad), cfg.reference.att.default_sigma, n)
     c_eb = np.swapaxes(rot_be, -1, -2)
     to_b = c_eb @ c_ne
     att_cov_b = to_b @ att_ned @ np.swapaxes(to_b, -1, -2)

@@ -32,19 +32,20 @@ from motion. The fit is iterated with the solve (``Smoother.finish``) until its 
 correlation times change by less than ``ADAPT_TOLERANCE``.
 
 Public names: ADAPT_TOLERANCE, ADAPT_ABOVE_CHI2_PER_DIM, MIN_KEYFRAMES, FAMILIES, FamilyFit,
-FamilyModel, family_model, fit_family, fit_all, fit_drift, draw_posterior, posterior_samples,
+family_model, fit_family, fit_all, fit_drift, draw_posterior, posterior_samples,
 reference_errors, to_config, model_of, changed, describe, step.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from itertools import pairwise
 
 import gtsam
 import numpy as np
 
 from memscal.graph import factors as fx
+from memscal.reference_model import FAMILIES, FamilyErrors
 
 #: "auto" adapts when a reference family's chi2/dim exceeds this (or is below memscal.quality's
 #: pessimistic limit). Under a true model a family sits at or below 1 (the states absorb part
@@ -67,7 +68,6 @@ _LAGS = np.array([1, 2, 3, 4, 6, 8, 11, 16, 22, 32, 45, 64, 90, 128, 180, 256, 3
 #: noise at the keyframes (its variogram is flat from the first lag), so it is white here.
 _TAUS_DT = np.geomspace(2.0, 5000.0, 70)
 
-FAMILIES = ("att", "pos", "vel")
 
 
 @dataclass
@@ -311,29 +311,9 @@ def fit_drift(drift: np.ndarray, draws: list[gtsam.VectorValues], u: np.ndarray,
     return out
 
 
-@dataclass(frozen=True)
-class FamilyModel:
-    """One reference family's error model as a SmootherConfig holds it: Gauss-Markov and
-    white sigma scales of the reported sigmas, the white floor (rad, m or m/s), tau (s)."""
-
-    gm_scale: float
-    white_scale: float
-    floor: float
-    tau_s: float
-
-
-_FLOORS = {"att": "reference_att_floor_rad", "pos": "reference_pos_floor_m",
-           "vel": "reference_vel_floor_m_s"}
-
-
-def family_model(cfg, family: str) -> FamilyModel:
+def family_model(cfg, family: str) -> FamilyErrors:
     """The error model of family "att" | "pos" | "vel" in SmootherConfig cfg."""
-    p = _FIELDS[family]
-    return FamilyModel(getattr(cfg, f"{p}_sigma_scale"), getattr(cfg, f"{p}_white_scale"),
-                       getattr(cfg, _FLOORS[family]), getattr(cfg, f"{p}_tau_s"))
-
-
-_FIELDS = {"att": "reference_att", "pos": "reference_pos", "vel": "reference_vel"}
+    return cfg.reference.family(family)
 
 
 def to_config(cfg, fits: dict[str, FamilyFit]):
@@ -342,15 +322,14 @@ def to_config(cfg, fits: dict[str, FamilyFit]):
     exact for white plus Gauss-Markov errors). A round moves each scale and tau by at most
     MAX_STEP: a fit feeds the next solve, whose residuals the next fit sees, and damping
     keeps the loop from running away where the data determine a family weakly."""
-    from dataclasses import replace
-
-    kw = {"reference_error_model": "augmented"}
+    model = cfg.reference
     for f, fit in fits.items():
-        p, now = _FIELDS[f], family_model(cfg, f)
-        kw[f"{p}_sigma_scale"] = step(now.gm_scale, float(np.sqrt(fit.gm_var)))
-        kw[f"{p}_white_scale"] = step(now.white_scale, float(np.sqrt(fit.white_var)))
-        kw[f"{p}_tau_s"] = step(now.tau_s, fit.tau_s)
-    return replace(cfg, **kw)
+        now = model.family(f)
+        model = model.with_family(f, gm_scale=step(now.gm_scale, float(np.sqrt(fit.gm_var))),
+                                  white_scale=step(now.white_scale,
+                                                   float(np.sqrt(fit.white_var))),
+                                  tau_s=step(now.tau_s, fit.tau_s))
+    return replace(cfg, reference=model, reference_error_model="augmented")
 
 
 #: Largest factor by which one adaptation round changes a scale or a tau.

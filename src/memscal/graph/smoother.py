@@ -37,6 +37,7 @@ from memscal.io.timing import SampleClock
 from memscal.nav import increments
 from memscal.nav.epochs import Epochs, outages, select_epochs
 from memscal.nav.error_model import correct
+from memscal.reference_model import FamilyErrors
 
 
 @dataclass
@@ -143,7 +144,7 @@ def _interval_of_row(row: np.ndarray) -> dict:
 
 
 def _differenced_cov(phi: np.ndarray, cov: np.ndarray,
-                     model: reference_fit.FamilyModel) -> np.ndarray:
+                     model: FamilyErrors) -> np.ndarray:
     """Covariance of e(k+1) - phi e(k) for a reference error e = g + w: the Gauss-Markov
     part's innovation (1 - phi^2) s_g^2 S plus the white part (reported-relative and
     floor) of both samples, (1 + phi^2) (s_w^2 S + floor^2 I). cov: (K, 3, 3) reported."""
@@ -152,7 +153,7 @@ def _differenced_cov(phi: np.ndarray, cov: np.ndarray,
     return (1.0 - p2) * model.gm_scale**2 * cov + (1.0 + p2) * white
 
 
-def _absolute_scale(gm_ref: bool, model: reference_fit.FamilyModel, dt_s: float) -> float:
+def _absolute_scale(gm_ref: bool, model: FamilyErrors, dt_s: float) -> float:
     """Variance factor of an absolute reference factor: the stationary prior of the first
     keyframe (Gauss-Markov model, s_g^2 + s_w^2), or every keyframe's factor inflated by
     tau / dt (the "inflated" model)."""
@@ -495,8 +496,8 @@ class Smoother:
             if has_rimu:
                 if init is None or not values.exists(fx.RB_KEY):
                     values.insert(fx.RB_KEY, gtsam.imuBias.ConstantBias())
-                add(fx.reference_bias_prior(cfg.reference_accel_bias_sigma_m_s2,
-                                            cfg.reference_gyro_bias_sigma_rad_s),
+                add(fx.reference_bias_prior(cfg.reference.accel_bias_sigma_m_s2,
+                                            cfg.reference.gyro_bias_sigma_rad_s),
                     "reference_imu_bias_prior")
         gm_ref = self._gauss_markov_reference()
 
@@ -538,8 +539,8 @@ class Smoother:
                 if m["rimu_ok"][j]:
                     add(fx.reference_imu_factor(k, m["rimu_w"][j], m["rimu_a"][j],
                                                 m["rimu_dt"][j], refk.gravity_e[j],
-                                                cfg.reference_gyro_noise_rad_sqrt_s,
-                                                cfg.reference_accel_noise_m_s_sqrt_s,
+                                                cfg.reference.gyro_noise_rad_sqrt_s,
+                                                cfg.reference.accel_noise_m_s_sqrt_s,
                                                 pr.integration_sigma), "increments")
             elif (not gm_ref and m["mems_ok"][j] and m["on_ref"][j]
                   and m["on_ref"][j + 1]):
@@ -548,13 +549,13 @@ class Smoother:
                 # at hand are inflated by tau / keyframe_dt)
                 add(fx.relative_pose_factor(k, refk.rot_be[j], refk.pos_e[j],
                                             refk.rot_be[j + 1], refk.pos_e[j + 1],
-                                            refk.att_cov_b[j] * rel(cfg.reference_att_tau_s, dt)
+                                            refk.att_cov_b[j] * rel(cfg.reference.att.tau_s, dt)
                                             + np.eye(3) * 1e-14,
-                                            refk.pos_cov_b[j] * rel(cfg.reference_pos_tau_s, dt)
+                                            refk.pos_cov_b[j] * rel(cfg.reference.pos.tau_s, dt)
                                             + np.eye(3) * 1e-8),
                     "increments")
                 add(fx.velocity_change_factor(k, refk.vel_e[j + 1] - refk.vel_e[j],
-                                              refk.vel_cov_e[j] * rel(cfg.reference_vel_tau_s,
+                                              refk.vel_cov_e[j] * rel(cfg.reference.vel.tau_s,
                                                                       dt)
                                               + np.eye(3) * 1e-10),
                     "increments")
@@ -642,9 +643,8 @@ class Smoother:
             # the differenced steps' covariances, whitened all at once
             jj = np.array([js[i] for i in steps])
             dt = np.array([heres[i]["t"] - prevs[i]["t"] for i in steps])
-            pa = np.exp(-dt / cfg.reference_att_tau_s)
-            pp = np.exp(-dt / cfg.reference_pos_tau_s)
-            pv = np.exp(-dt / cfg.reference_vel_tau_s)
+            pa, pp, pv = (np.exp(-dt / cfg.reference.family(f).tau_s)
+                          for f in ("att", "pos", "vel"))
             ma, mp, mv = (reference_fit.family_model(cfg, f) for f in ("att", "pos", "vel"))
             w_att = fx.whitening(_differenced_cov(pa, refk.att_cov_e[jj], ma))
             w_pos = fx.whitening(_differenced_cov(pp, refk.pos_cov_e[jj], mp))
