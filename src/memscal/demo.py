@@ -42,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     from memscal.compare import format_table
-    from memscal.compare_report import write_html
+    from memscal.compare.report import write_html
     from memscal.io.writer import write_log
     from memscal.jsonfile import write_text_atomic
     from memscal.service.client import Client

@@ -282,7 +282,7 @@ def run_compare_remote(args) -> int:
     if args.out:
         _write_json(args.out, doc)
     if args.report:
-        from memscal.compare_report import write_html
+        from memscal.compare.report import write_html
 
         write_html(doc, args.report)
         print(f"report: {args.report}")

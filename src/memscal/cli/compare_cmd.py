@@ -70,7 +70,7 @@ def run(args) -> int:
         raise MemscalError(f"{args.out}: cannot write ({exc.strerror})") from None
     written = {"out": str(args.out)}
     if args.report:
-        from memscal.compare_report import write_html
+        from memscal.compare.report import write_html
 
         try:
             paths = write_html(cmp.document, args.report)

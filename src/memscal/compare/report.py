@@ -29,7 +29,9 @@ from typing import Any
 
 import numpy as np
 
-from memscal.compare import COEFFICIENT_NAMES, GROUPS, display_name, group_of
+from memscal.coefficients import COEFFICIENT_NAMES
+from memscal.compare.estimate import GROUPS, group_of
+from memscal.compare.text import display_name
 from memscal.jsonfile import to_json_types, write_text_atomic
 from memscal.units import DEG_H
 
