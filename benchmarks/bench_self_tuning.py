@@ -93,7 +93,12 @@ def run_case(args: tuple) -> dict:
             "duration_s": float(sim.log.mems.time_s[-1] - sim.log.mems.time_s[0]),
             "verdict": res.report["quality"]["verdict"],
             "chi2_per_dim": res.report["quality"]["chi2_per_dim"],
+            "reasons": res.report["quality"]["reasons"],
             "adapted": bool(rm.get("adapted")), "reference_model_used": rm.get("used"),
+            "settled": rm.get("converged", True),
+            "rounds": [{k: r.get(k) for k in ("round", "model_change", "result_shift_sigma",
+                                              "result_sigma_change")}
+                       for r in rm.get("rounds", [])],
             "noise": res.report["noise_model"]["source"],
             "run_time_s": time.perf_counter() - t0}
 
