@@ -59,6 +59,7 @@ def test_a_wrong_lever_arm_fails_and_is_named():
     assert dl[0] == pytest.approx(0.5, abs=0.05) and abs(dl[1]) < 0.05
 
 
+@pytest.mark.slow   # ~1 min on 2 busy cores; the default suite stays under 10 min
 def test_swapped_axes_fail_and_are_named():
     _, res = _result("swapped")
     q = res.report["quality"]

@@ -135,6 +135,7 @@ def test_assumed_model_that_fits_is_kept(misreported):
     assert rm["used"] == rm["assumed"]
 
 
+@pytest.mark.slow   # ~1 min on 2 busy cores; the default suite stays under 10 min
 def test_drift_model_from_the_log_when_the_prior_has_none():
     """A factory document without a drift model (the unit's in-run drift is 0.02 deg/h and
     0.02 mg, tau 600 s): the prior's default drift (capped at the document's bias sigmas,
