@@ -8,7 +8,6 @@ import json
 from memscal.coefficients import save_coefficients
 from memscal.progress import Progress
 from memscal.sim import profiles
-from memscal.sim.drive import SimConfig, simulate
 
 
 def _vec3(text: str) -> tuple[float, float, float]:
@@ -19,7 +18,9 @@ def _vec3(text: str) -> tuple[float, float, float]:
 
 
 def register(sub) -> None:
+    # argparse formats help with %: a profile description with "1 %" must not break --help
     prof_help = "; ".join(f"{k}: {p.description}" for k, p in profiles.PROFILES.items())
+    prof_help = prof_help.replace("%", "%%")
     p = sub.add_parser(
         "simulate", help="simulate a car drive with a MEMS IMU beside a reference INS/GNSS",
         description=(
@@ -138,6 +139,7 @@ def _independent_config(args):
 
 def run(args) -> int:
     from memscal.io.writer import write_log
+    from memscal.sim.drive import SimConfig, simulate  # numba kernels: only when simulating
 
     cfg = SimConfig(profile=args.profile, seed=args.seed, driving_s=args.duration,
                     stationary_s=args.stationary, mems_rate_hz=args.rate,
