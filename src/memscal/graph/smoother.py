@@ -1069,7 +1069,7 @@ class Smoother:
                 if shift < SETTLED_SHIFT_SIGMA and change < SETTLED_SIGMA_CHANGE:
                     break    # the model still moves, but no longer what it determines
             if rnd == rounds:
-                converged = False
+                converged = rounds == 0      # rounds used up, the model still moving
                 break
             before = after
             draws, how = reference_fit.draw_posterior(graph, est, cov_of, rng)
