@@ -528,21 +528,11 @@ def run_ekf(log: CalibrationLog, config: EkfConfig | None = None,
     return res
 
 
-def _filter_pass(log: CalibrationLog, cfg: EkfConfig, factory: CoefficientSet | None,
-                 report_progress, applied_offset_s: float) -> EkfResult:
-    """One pass of the filter over a log on the reference clock, whose MEMS stamps carry
-    ``applied_offset_s`` of time offset already estimated."""
-    t_wall = _time.perf_counter()
-    prior = resolve_prior(log, factory, cfg)
-    prep = _prepare(log, cfg)
-    meta = log.metadata
-    noise = prior.noise
-    q_mount = transform.euler_to_quat(*meta.mounting_rpy_rad)
-    c_mount = transform.quat_to_dcm(q_mount)
-    n_s, n_a = M.N_STATE, M.N_AUG
-
-    # ---- scaling of the state (conditioning): P_s = P / (S S^T)
-    scale = np.ones(n_a)
+def _state_scale(noise: M.SensorNoise, prior: Prior, cfg: EkfConfig,
+                 tau_sigma: float) -> np.ndarray:
+    """Scale S of the augmented state for conditioning (the filter keeps P / (S S^T)): each
+    state's prior sigma or a typical size, in its physical unit."""
+    scale = np.ones(M.N_AUG)
     scale[M.PSI] = 1e-4
     scale[M.BG_GM] = np.where(noise.gyro_gm_sigma > 0, noise.gyro_gm_sigma, 1e-6)
     scale[M.DP] = 1.0
@@ -560,12 +550,16 @@ def _filter_pass(log: CalibrationLog, cfg: EkfConfig, factory: CoefficientSet | 
     scale[M.NU_A] = np.maximum(noise.accel_vrw, 1e-7) * np.sqrt(cfg.update_dt_s)
     scale[M.W_DV] = 1e-3
     scale[M.W_DATT] = 1e-5
-    tau_sigma = cfg.time_offset_sigma_s if cfg.estimate_time_offset else 1e-9
     scale[M.TAU] = tau_sigma
     scale[M.DV_START] = scale[M.DV]
-    inv_scale = 1.0 / scale
+    return scale
 
-    # ---- initial covariance (physical), then scaled
+
+def _initial_covariance(prep: _Prepared, noise: M.SensorNoise, prior: Prior, cfg: EkfConfig,
+                        tau_sigma: float) -> np.ndarray:
+    """P0 of the permanent states (physical units): the MEMS starts from the reference, so
+    its initial attitude, position and velocity errors are the reference's own."""
+    n_s = M.N_STATE
     p0 = np.zeros((n_s, n_s))
     att_cov = _euler_ned_cov(prep.euler_ref[0], prep.att_sigma[0])
     p0[M.PSI, M.PSI] = att_cov + np.eye(3) * cfg.initial_att_sigma_rad**2
@@ -586,6 +580,26 @@ def _filter_pass(log: CalibrationLog, cfg: EkfConfig, factory: CoefficientSet | 
     p0[M.REF_BG, M.REF_BG] = np.eye(3) * cfg.reference.gyro_bias_sigma_rad_s**2
     p0[M.REF_BA, M.REF_BA] = np.eye(3) * cfg.reference.accel_bias_sigma_m_s2**2
     p0[M.TAU, M.TAU] = tau_sigma**2
+    return p0
+
+
+def _filter_pass(log: CalibrationLog, cfg: EkfConfig, factory: CoefficientSet | None,
+                 report_progress, applied_offset_s: float) -> EkfResult:
+    """One pass of the filter over a log on the reference clock, whose MEMS stamps carry
+    ``applied_offset_s`` of time offset already estimated."""
+    t_wall = _time.perf_counter()
+    prior = resolve_prior(log, factory, cfg)
+    prep = _prepare(log, cfg)
+    meta = log.metadata
+    noise = prior.noise
+    q_mount = transform.euler_to_quat(*meta.mounting_rpy_rad)
+    c_mount = transform.quat_to_dcm(q_mount)
+    n_s, n_a = M.N_STATE, M.N_AUG
+
+    tau_sigma = cfg.time_offset_sigma_s if cfg.estimate_time_offset else 1e-9
+    scale = _state_scale(noise, prior, cfg, tau_sigma)
+    inv_scale = 1.0 / scale
+    p0 = _initial_covariance(prep, noise, prior, cfg, tau_sigma)
     s_perm = scale[:n_s]
     P = p0 * np.outer(inv_scale[:n_s], inv_scale[:n_s])
     x = np.zeros(n_s)            # physical error-state estimate (ref parts persist)
