@@ -111,3 +111,45 @@ def test_command_line_applies_the_stored_offset_as_the_library_does(tmp_path):
     lib = calibrate(sim.log, SmootherConfig())
     d = (coefficient_vector(load_coefficients(out)) - lib.calibration) / lib.sigma
     assert np.abs(d).max() < 0.01
+
+
+@pytest.mark.slow
+def test_every_entry_point_gives_the_same_coefficients(tmp_path):
+    """One log with a stored MEMS time offset (stamps 40 ms late): the library on the log in
+    memory, ``memscal calibrate`` on the file, ``compare``'s smoother and a service job give
+    the same coefficients. The library and compare solve the log in memory, the command and
+    the service stream the file; all run graph.stream's one path, so they agree to round-off
+    (0.001 sigma is far below any change of model or setting: 0.01 sigma moves under a
+    changed chunk size)."""
+    from memscal.coefficients import CoefficientSet, load_coefficients
+    from memscal.compare import coefficient_vector, run_comparison
+    from memscal.io.reader import read_log
+    from memscal.io.writer import write_log
+    from memscal.service.client import Client
+    from memscal.service.launch import ServiceProcess
+
+    sim = simulate_independent(IndependentConfig(
+        seed=5, driving_s=300.0, stationary_s=60.0, mems=StreamTiming(200.0, stamp_delay_s=0.04)))
+    log_path, out = tmp_path / "d.mcap", tmp_path / "r.json"
+    write_log(log_path, sim.log)
+    lib = calibrate(sim.log, SmootherConfig())
+    found = {}
+    proc = subprocess.run([sys.executable, "-m", "memscal", "calibrate", str(log_path),
+                           "--out", str(out), "--quiet"], capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    found["calibrate command"] = coefficient_vector(load_coefficients(out))
+    cmp = run_comparison(read_log(log_path))
+    found["compare"] = cmp.estimates["smoother"].value
+    svc = ServiceProcess(tmp_path / "data", instance="svc-same")
+    try:
+        svc.start()
+        with Client([svc.endpoint], timeout_s=60) as c:
+            job = c.submit(log_path, unit=sim.log.metadata.unit_serial)
+            assert c.wait(job["id"], timeout_s=300)["state"] == "done"
+            found["service"] = coefficient_vector(CoefficientSet.from_json(c.result(job["id"])))
+    finally:
+        svc.stop()
+    for where, v in found.items():
+        d = np.abs(v - lib.calibration) / lib.sigma
+        assert d.max() < 1e-3, f"{where}: {d.max():.2e} sigma from the library's result"
