@@ -344,6 +344,7 @@ def test_reference_outage_skips_observations_and_says_so(bench):
     assert derived.report["ekf"]["gating"]["theta"]["skipped_reference_gap"] == 11
 
 
+@pytest.mark.slow   # ~25 s; keeps the default suite under 10 min on 2 cores
 def test_nees_of_calibration_states_over_three_seeds():
     """The smaller version of benchmarks/bench_ekf.py: 3 drives of 15 min."""
     nees = []

@@ -18,6 +18,7 @@ def test_ideal_unit_navigates_one_hour_within_5_m(ideal_drive):
         assert fi.max_ds_m < 5.0, vertical
 
 
+@pytest.mark.slow   # ~25 s; keeps the default suite under 10 min on 2 cores
 def test_ideal_unit_with_lever_arm_navigates_within_5_m():
     """The MEMS at a lever arm sees the rotation of the car about the reference point: its
     free-inertial velocity must match the velocity of the MEMS point, obtained here by
