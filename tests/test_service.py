@@ -343,6 +343,7 @@ def test_sigkill_mid_job_then_restart_completes(tmp_path):
         svc.stop()
 
 
+@pytest.mark.slow   # a load test, ~40 s; keeps the default suite under 10 min
 def test_twenty_clients_submit_at_once(tmp_path):
     """20 client processes submit 20 different logs (20 units) at the same moment to a
     service with 2 workers: every one gets its own unit's coefficients back."""
