@@ -30,13 +30,9 @@ def load_inputs(args) -> tuple:
     """(factory, noise, truth) of the parsed options (None where an option is absent or
     not offered by the command); a bad file raises the reader's error naming it."""
     from memscal.coefficients import load_coefficients
+    from memscal.noise.model import load_noise
 
-    factory = getattr(args, "factory", None)
-    noise = getattr(args, "noise", None)
-    truth = getattr(args, "truth", None)
-    if noise:
-        from memscal.noise.model import load_noise
-
-        noise = load_noise(noise)
-    return (load_coefficients(factory) if factory else None, noise or None,
+    factory, noise, truth = (getattr(args, k, None) for k in ("factory", "noise", "truth"))
+    return (load_coefficients(factory) if factory else None,
+            load_noise(noise) if noise else None,
             load_coefficients(truth) if truth else None)

@@ -10,10 +10,10 @@ family plus a small white floor (memscal.reference_model). This module fits, per
 
 to the estimated reference errors e_k = reference - estimate at the keyframes, S_k the
 reported (or default) covariance, normalized per axis so that c and a are squared scale
-factors of the reported sigmas. The pooled sample autocovariance C(l) of the normalized
-errors over lags l (within runs of consecutive reference keyframes; outages break them)
-gives the variogram D(l) = a + c (1 - exp(-l dt / tau)), fitted over a grid
-of tau (a, c >= 0 by least squares with relative weights per tau).
+factors of the reported sigmas. The pooled variogram of the normalized errors, D(l) =
+E[(e_k+l - e_k)^2] / 2 over lags l (within runs of consecutive reference keyframes; outages
+break them), is a + c (1 - exp(-l dt / tau)), fitted over a grid of tau (a, c >= 0 by least
+squares with relative weights per tau).
 
 The smoother's factors take the fit in one of two forms (``to_config``):
 - **white** where the correlated part adds less long-run variance than the white one
@@ -32,7 +32,7 @@ from motion. The fit is iterated with the solve (``Smoother.finish``) until its 
 correlation times change by less than ``ADAPT_TOLERANCE``.
 
 Public names: ADAPT_TOLERANCE, ADAPT_ABOVE_CHI2_PER_DIM, MIN_KEYFRAMES, FAMILIES, FamilyFit,
-family_model, fit_family, fit_all, fit_drift, draw_posterior, posterior_samples,
+fit_family, fit_all, fit_drift, draw_posterior, posterior_samples,
 reference_errors, to_config, model_of, changed, describe, step.
 """
 
@@ -45,7 +45,7 @@ import gtsam
 import numpy as np
 
 from memscal.graph import factors as fx
-from memscal.reference_model import FAMILIES, FamilyErrors
+from memscal.reference_model import FAMILIES
 
 #: "auto" adapts when a reference family's chi2/dim exceeds this (or is below memscal.quality's
 #: pessimistic limit). Under a true model a family sits at or below 1 (the states absorb part
@@ -311,11 +311,6 @@ def fit_drift(drift: np.ndarray, draws: list[gtsam.VectorValues], u: np.ndarray,
     return out
 
 
-def family_model(cfg, family: str) -> FamilyErrors:
-    """The error model of family "att" | "pos" | "vel" in SmootherConfig cfg."""
-    return cfg.reference.family(family)
-
-
 def to_config(cfg, fits: dict[str, FamilyFit]):
     """A copy of SmootherConfig cfg with the fitted families' scales and taus, solved with
     the errors' Gauss-Markov part as variables (``reference_error_model="augmented"``,
@@ -349,7 +344,7 @@ def model_of(cfg) -> dict[str, dict]:
     reported sigmas, tau, floor)."""
     out = {}
     for f in FAMILIES:
-        m = family_model(cfg, f)
+        m = cfg.reference.family(f)
         out[f] = {"factors": cfg.reference_error_model, "gm_sigma_scale": m.gm_scale,
                   "white_sigma_scale": m.white_scale, "tau_s": m.tau_s, "floor": m.floor}
     return out

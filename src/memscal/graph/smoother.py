@@ -581,7 +581,7 @@ class Smoother:
             self._prev_ref = None
         prev = self._prev_ref
         eye = np.eye(3)
-        fams = {f: (used, key, cov, reference_fit.family_model(cfg, f))
+        fams = {f: (used, key, cov, cfg.reference.family(f))
                 for f, used, key, cov in (("att", use_att, fx.EA, refk.att_cov_e),
                                           ("pos", cfg.use_position, fx.EP, refk.pos_cov_e),
                                           ("vel", cfg.use_velocity, fx.EV, refk.vel_cov_e))}
@@ -645,7 +645,7 @@ class Smoother:
             dt = np.array([heres[i]["t"] - prevs[i]["t"] for i in steps])
             pa, pp, pv = (np.exp(-dt / cfg.reference.family(f).tau_s)
                           for f in ("att", "pos", "vel"))
-            ma, mp, mv = (reference_fit.family_model(cfg, f) for f in ("att", "pos", "vel"))
+            ma, mp, mv = (cfg.reference.family(f) for f in ("att", "pos", "vel"))
             w_att = fx.whitening(_differenced_cov(pa, refk.att_cov_e[jj], ma))
             w_pos = fx.whitening(_differenced_cov(pp, refk.pos_cov_e[jj], mp))
             w_vel = fx.whitening(_differenced_cov(pv, refk.vel_cov_e[jj], mv))
@@ -671,7 +671,7 @@ class Smoother:
                         "reference_velocity")
             else:
                 # stationary prior of the first keyframe, or (inflated model) every keyframe
-                f_att, f_pos, f_vel = (_absolute_scale(gm_ref, reference_fit.family_model(cfg, f),
+                f_att, f_pos, f_vel = (_absolute_scale(gm_ref, cfg.reference.family(f),
                                                        kdt) for f in ("att", "pos", "vel"))
                 if use_att or cfg.use_position:
                     att = refk.att_cov_b[j] * f_att if use_att else np.eye(3) * 1e4
