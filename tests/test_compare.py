@@ -90,6 +90,7 @@ def files(tmp_path_factory):
 
 
 # ----------------------------------------------------------------------------- end to end
+@pytest.mark.slow   # ~28 s; the other CLI end-to-end test stays in the default suite
 def test_cli_end_to_end_with_truth_report_and_csv_estimates(files):
     d = files["dir"]
     out, report = d / "cmp.json", d / "report" / "cmp.html"

@@ -63,6 +63,7 @@ def test_pipeline_command_writes_both_levels_and_the_report(short_pair, tmp_path
     assert "reduced the maximum dS" in printed
 
 
+@pytest.mark.slow   # ~18 s; keeps the default suite under 10 min
 def test_predicted_drift_decays_from_the_estimate_at_the_start(short_pair, tmp_path):
     """Variant (4)'s drift series: zero before the start, the smoother's drift estimate of
     the start's keyframe at the start, then b0 exp(-A dt) with the identified A."""

@@ -105,6 +105,7 @@ def misreported():
     return sim
 
 
+@pytest.mark.slow   # ~60 s: three adaptation rounds of a 30-min drive
 def test_misreported_sigmas_are_adapted(misreported):
     """Held at the assumed model the fit fails (reference chi2/dim ~9); adapted ("auto"
     sees the contradiction), the Gauss-Markov scales come out near 3 (the velocity family,
