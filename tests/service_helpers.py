@@ -6,6 +6,7 @@ acknowledged chunk and waits for a line on stdin before sending the next).
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import functools
 import os
@@ -17,8 +18,28 @@ from memscal.service.launch import ServiceProcess, free_port, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 PYTHON = sys.executable
-__all__ = ["PYTHON", "ROOT", "ServiceProcess", "cli", "free_port", "pid_alive",
-           "short_drive", "wait_for", "write_drive"]
+__all__ = ["PYTHON", "ROOT", "ServiceProcess", "cli", "connected_client", "free_port",
+           "pid_alive", "running_service", "short_drive", "wait_for", "write_drive"]
+
+
+@contextlib.contextmanager
+def running_service(data_dir: Path, instance: str, config: dict):
+    """A ServiceProcess started on data_dir, stopped on exit."""
+    svc = ServiceProcess(data_dir, instance=instance, config=config)
+    try:
+        yield svc.start()
+    finally:
+        svc.stop()
+
+
+@contextlib.contextmanager
+def connected_client(service: ServiceProcess, timeout_s: float = 30.0):
+    """A Client of the service, once its liveliness token is seen."""
+    from memscal.service.client import Client
+
+    with Client([service.endpoint], timeout_s=timeout_s) as c:
+        wait_for(lambda: service.instance in c.instances(), 10, "the liveliness token")
+        yield c
 
 
 def pid_alive(pid: int) -> bool:

@@ -22,8 +22,10 @@ from service_helpers import (
     ROOT,
     ServiceProcess,
     cli,
+    connected_client,
     free_port,
     pid_alive,
+    running_service,
     short_drive,
     wait_for,
     write_drive,
@@ -45,18 +47,14 @@ def log_path(tmp_path_factory, drive):
 
 @pytest.fixture(scope="module")
 def service(tmp_path_factory):
-    svc = ServiceProcess(tmp_path_factory.mktemp("svc") / "data", instance="svc-main",
-                         config=SERVICE_CONFIG)
-    try:
-        yield svc.start()
-    finally:
-        svc.stop()
+    data = tmp_path_factory.mktemp("svc") / "data"
+    with running_service(data, "svc-main", SERVICE_CONFIG) as svc:
+        yield svc
 
 
 @pytest.fixture(scope="module")
 def client(service):
-    with Client([service.endpoint], timeout_s=30.0) as c:
-        wait_for(lambda: service.instance in c.instances(), 10, "the liveliness token")
+    with connected_client(service) as c:
         yield c
 
 
@@ -430,6 +428,7 @@ def test_serve_rejects_bad_configuration(tmp_path):
     assert "cannot reach a Zenoh peer or router at tcp/127.0.0.1:1" in r.stderr
 
 
+@pytest.mark.slow   # ~30 s; keeps the default suite under 10 min
 def test_recycled_workers_take_no_next_job(tmp_path):
     """worker_recycle_mb 0: every worker exits after its job (as after a one-hour log);
     jobs queued meanwhile still run, each on a fresh worker, none is lost."""

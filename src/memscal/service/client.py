@@ -162,6 +162,10 @@ class Client:
         except OSError as exc:
             raise ServiceError(f"{path}: cannot read ({exc.strerror})", "local") from None
         inst = instance or self.pick_instance()
+        # the service's transport drops a message over its chunk limit unanswered
+        limit = self._request(api.key(inst, "info")).get("limits", {}).get("max_chunk_bytes")
+        if isinstance(limit, int) and limit > 0:
+            chunk_bytes = min(chunk_bytes, limit)
         sha = file_sha256(path)
         begin = self._request(api.key(inst, "upload", "begin"),
                               payload={"sha256": sha, "size": size, "kind": kind,

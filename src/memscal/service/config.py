@@ -35,6 +35,7 @@ class ServiceConfig:
     max_attempts: int = 3                  # runs of a job interrupted by a service crash
     progress_interval_s: float = 0.5       # least time between progress publications
     worker_recycle_mb: int = 800           # a worker holding more after a job is replaced
+    upload_expiry_s: float = 7 * 86400.0   # an unfinished upload idle this long is deleted
 
     def check(self) -> ServiceConfig:
         ints = {"workers": 1, "max_queue": 1, "max_chunk_bytes": 1024, "max_upload_bytes": 1024,
@@ -44,6 +45,10 @@ class ServiceConfig:
             if not isinstance(v, int) or isinstance(v, bool) or v < low:
                 raise MemscalError(f"service configuration: {name} must be an integer >= "
                                    f"{low}, got {v!r}")
+        v = self.upload_expiry_s
+        if not isinstance(v, int | float) or isinstance(v, bool) or not v > 0:
+            raise MemscalError(f"service configuration: upload_expiry_s must be a number > 0 "
+                               f"(seconds), got {v!r}")
         for name in ("listen", "connect"):
             v = getattr(self, name)
             if v is None:

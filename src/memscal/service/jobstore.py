@@ -16,6 +16,7 @@ import sqlite3
 import threading
 import time
 import uuid
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -64,6 +65,20 @@ class JobStore:
         with self._lock:
             self._db.close()
 
+    @contextmanager
+    def _transaction(self):
+        """BEGIN IMMEDIATE .. COMMIT under the lock; rolled back on any error (a failed
+        COMMIT, a full disk for one, has already ended the transaction: no second error)."""
+        with self._lock:
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                yield self._db
+                self._db.execute("COMMIT")
+            except BaseException:
+                if self._db.in_transaction:
+                    self._db.execute("ROLLBACK")
+                raise
+
     def _tx(self, sql: str, args: tuple = ()) -> sqlite3.Cursor:
         with self._lock:
             return self._db.execute(sql, args)
@@ -101,22 +116,14 @@ class JobStore:
                    max_active: int) -> dict | None:
         """Persist a queued job; None if ``max_active`` jobs are already queued or running."""
         job_id = uuid.uuid4().hex[:16]
-        with self._lock:
-            self._db.execute("BEGIN IMMEDIATE")
-            try:
-                (n,) = self._db.execute("SELECT COUNT(*) FROM jobs WHERE state IN (?,?)",
-                                        ACTIVE).fetchone()
-                if n >= max_active:
-                    self._db.execute("ROLLBACK")
-                    return None
-                self._db.execute(
-                    "INSERT INTO jobs (id, kind, unit, log_sha256, options, state, created_s) "
-                    "VALUES (?,?,?,?,?,'queued',?)",
-                    (job_id, kind, unit, log_sha, json.dumps(options), time.time()))
-                self._db.execute("COMMIT")
-            except BaseException:
-                self._db.execute("ROLLBACK")
-                raise
+        with self._transaction() as db:
+            (n,) = db.execute("SELECT COUNT(*) FROM jobs WHERE state IN (?,?)",
+                              ACTIVE).fetchone()
+            if n >= max_active:
+                return None
+            db.execute("INSERT INTO jobs (id, kind, unit, log_sha256, options, state, "
+                       "created_s) VALUES (?,?,?,?,?,'queued',?)",
+                       (job_id, kind, unit, log_sha, json.dumps(options), time.time()))
         return self.job(job_id)
 
     @staticmethod
@@ -151,20 +158,18 @@ class JobStore:
                      "state='running'", (phase, fraction, json.dumps(partial), job_id))
 
     def finish_job(self, job_id: str, unit: str, coefficients: str,
-                   compare: str | None) -> None:
-        """Result row + state done in one transaction."""
+                   compare: str | None) -> bool:
+        """State done and the result row in one transaction, only if the job is still
+        running (a cancel that came first wins); returns whether it was stored."""
         now = time.time()
-        with self._lock:
-            self._db.execute("BEGIN IMMEDIATE")
-            try:
-                self._db.execute("INSERT OR REPLACE INTO results VALUES (?,?,?,?,?)",
-                                 (job_id, unit, now, coefficients, compare))
-                self._db.execute("UPDATE jobs SET state='done', phase='done', fraction=1, "
-                                 "finished_s=? WHERE id=?", (now, job_id))
-                self._db.execute("COMMIT")
-            except BaseException:
-                self._db.execute("ROLLBACK")
-                raise
+        with self._transaction() as db:
+            cur = db.execute("UPDATE jobs SET state='done', phase='done', fraction=1, "
+                             "finished_s=? WHERE id=? AND state='running'", (now, job_id))
+            if cur.rowcount == 0:
+                return False
+            db.execute("INSERT OR REPLACE INTO results VALUES (?,?,?,?,?)",
+                       (job_id, unit, now, coefficients, compare))
+        return True
 
     def end_job(self, job_id: str, state: str, error: str | None = None) -> bool:
         """Set a final state (failed, cancelled) of a job still queued or running."""
@@ -177,6 +182,21 @@ class JobStore:
         counted as an attempt."""
         self._tx("UPDATE jobs SET state='queued', phase='queued after shutdown', "
                  "attempts=MAX(attempts-1, 0) WHERE id=? AND state='running'", (job_id,))
+
+    def retry_or_fail(self, job_id: str, max_attempts: int, why: str) -> bool:
+        """A running job whose worker died without a report (killed, out of memory): queued
+        again while it has had fewer than max_attempts runs, else failed with ``why``.
+        Returns whether it was queued again."""
+        with self._transaction() as db:
+            cur = db.execute("UPDATE jobs SET state='queued', phase=? WHERE id=? AND "
+                             "state='running' AND attempts < ?",
+                             (f"queued again: {why}", job_id, max_attempts))
+            if cur.rowcount:
+                return True
+            db.execute("UPDATE jobs SET state='failed', error=?, finished_s=? WHERE id=? AND "
+                       "state='running'", (f"{why} ({max_attempts} attempts)", time.time(),
+                                           job_id))
+        return False
 
     def requeue_interrupted(self, max_attempts: int) -> tuple[list[str], list[str]]:
         """Jobs left ``running`` by a crash: queued again, or failed after max_attempts runs.

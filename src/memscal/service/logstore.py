@@ -8,15 +8,23 @@ acknowledged. ``finish`` checks the whole file's hash, runs a content check (the
 validator) and renames it into ``files/<sha256><suffix>``; the same content uploaded again is
 complete at once (idempotent).
 
-Public names: LogStore, sha256_hex, SUFFIXES.
+The announced size and kind are written atomically (a temporary file, fsync, rename); an
+upload whose state file is unreadable anyway (a disk that lied) is discarded, and the
+client is told to begin again. A chunk that does not fit on the disk is not kept (the
+part file is cut back to what was acknowledged) and answers ``storage_full``. Uploads left
+unfinished for ``expire_s`` are deleted (``expire``).
+
+Public names: LogStore, sha256_hex, SUFFIXES, storage_error.
 """
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -37,6 +45,25 @@ def _check_sha(sha: str) -> str:
         raise RequestError(f"content hash {sha!r} is not a lowercase hex SHA-256 (64 digits)",
                            "bad_request")
     return sha
+
+
+def storage_error(exc: OSError, doing: str) -> RequestError:
+    """A service-side storage failure as a reply that names no path: ``storage_full`` for a
+    full disk or quota, else ``storage``."""
+    full = exc.errno in (errno.ENOSPC, errno.EDQUOT)
+    why = "its disk is full" if full else f"a storage error ({os.strerror(exc.errno or 0)})"
+    return RequestError(f"the service could not {doing}: {why}; nothing was stored, try "
+                        "again later", "storage_full" if full else "storage")
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", encoding="utf-8") as fh:
+        fh.write(text)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
 
 
 def _fsync_dir(path: Path) -> None:
@@ -90,10 +117,12 @@ class LogStore:
     def begin(self, sha: str, size: int, kind: str, name: str) -> dict:
         """Start or resume an upload; returns ``{"offset", "complete", "size"}``."""
         _check_sha(sha)
-        if kind not in SUFFIXES:
+        if not isinstance(kind, str) or kind not in SUFFIXES:
             raise RequestError(f"upload kind {kind!r} unknown: one of {', '.join(SUFFIXES)}",
                                "bad_payload")
-        suffix = Path(str(name)).suffix.lower() or SUFFIXES[kind][0]
+        if not isinstance(name, str):
+            raise RequestError(f"upload name must be a string, got {name!r}", "bad_payload")
+        suffix = Path(name).suffix.lower() or SUFFIXES[kind][0]
         if suffix not in SUFFIXES[kind]:
             raise RequestError(f"{name}: a {kind} upload must end in "
                                f"{' or '.join(SUFFIXES[kind])}", "bad_payload")
@@ -108,20 +137,25 @@ class LogStore:
             if done is not None:
                 return {"offset": done.stat().st_size, "size": done.stat().st_size,
                         "complete": True}
-            meta = {"size": size, "kind": kind, "suffix": suffix, "name": str(name)}
-            mp = self._meta(sha)
-            if mp.exists():
-                old = json.loads(mp.read_text())
+            meta = {"size": size, "kind": kind, "suffix": suffix, "name": name}
+            old = self._read_meta(sha, discard_torn=True)
+            if old is not None:
                 if old["size"] != size:
                     raise RequestError(f"upload {sha[:12]}: size {size} differs from the "
                                        f"{old['size']} bytes announced before", "bad_payload")
             else:
-                mp.write_text(json.dumps(meta))
+                try:
+                    _write_atomic(self._meta(sha), json.dumps(meta))
+                except OSError as exc:
+                    raise storage_error(exc, "begin the upload") from None
             part = self._part(sha)
             checking = self._checking(sha, suffix)
             if checking.exists():        # a service stopped while finish checked it
                 os.replace(checking, part)
-            part.touch(exist_ok=True)
+            try:
+                part.touch(exist_ok=True)
+            except OSError as exc:
+                raise storage_error(exc, "begin the upload") from None
             return {"offset": part.stat().st_size, "size": size, "complete": False}
 
     def append(self, sha: str, offset: int, data: bytes, chunk_sha: str) -> int:
@@ -138,11 +172,11 @@ class LogStore:
                                f"mismatch (sha256 of the {len(data)} bytes received is not "
                                f"{chunk_sha!r}); send the chunk again", "checksum")
         with self._lock:
-            mp = self._meta(sha)
-            if not mp.exists():
+            meta = self._read_meta(sha)
+            if meta is None:
                 raise RequestError(f"upload {sha[:12]} was not begun (or is already "
                                    f"complete): query upload/begin first", "unknown_upload")
-            size = json.loads(mp.read_text())["size"]
+            size = meta["size"]
             part = self._part(sha)
             have = part.stat().st_size
             if offset != have:
@@ -152,10 +186,14 @@ class LogStore:
             if have + len(data) > size:
                 raise RequestError(f"upload {sha[:12]}: chunk at {offset} of {len(data)} "
                                    f"bytes goes past the announced size {size}", "bad_payload")
-            with open(part, "ab") as fh:
-                fh.write(data)
-                fh.flush()
-                os.fsync(fh.fileno())
+            try:
+                with open(part, "ab") as fh:
+                    fh.write(data)
+                    fh.flush()
+                    os.fsync(fh.fileno())
+            except OSError as exc:
+                os.truncate(part, have)  # what was not acknowledged is not kept
+                raise storage_error(exc, f"store the chunk at offset {offset}") from None
             return have + len(data)
 
     def finish(self, sha: str, check: Callable[[Path, str], dict] | None = None
@@ -169,9 +207,9 @@ class LogStore:
             if done is not None:
                 return done, {}
             mp, part = self._meta(sha), self._part(sha)
-            if not mp.exists():
+            meta = self._read_meta(sha)
+            if meta is None:
                 raise RequestError(f"upload {sha[:12]} was not begun", "unknown_upload")
-            meta = json.loads(mp.read_text())
             have = part.stat().st_size
             if have != meta["size"]:
                 raise RequestError(f"upload {sha[:12]} is incomplete: {have} of "
@@ -197,6 +235,43 @@ class LogStore:
             mp.unlink(missing_ok=True)
             return final, details
 
+    def _read_meta(self, sha: str, discard_torn: bool = False) -> dict | None:
+        """The upload's announced size and kind; None if it was not begun. An unreadable
+        state file ends the upload (its bytes cannot be trusted to match it): discarded,
+        and unless ``discard_torn`` (begin starts afresh) the client is told so."""
+        mp = self._meta(sha)
+        try:
+            meta = json.loads(mp.read_text(encoding="utf-8"))
+            if isinstance(meta.get("size"), int) and meta.get("kind") in SUFFIXES:
+                return meta
+        except FileNotFoundError:
+            return None
+        except (OSError, ValueError, AttributeError):
+            pass
+        self._discard(sha)
+        if discard_torn:
+            return None
+        raise RequestError(f"upload {sha[:12]}: its state on the service was damaged and is "
+                           "discarded; begin the upload again", "unknown_upload")
+
     def _discard(self, sha: str) -> None:
         self._part(sha).unlink(missing_ok=True)
         self._meta(sha).unlink(missing_ok=True)
+
+    def expire(self, max_age_s: float, now: float | None = None) -> list[str]:
+        """Delete uploads not written to for max_age_s (abandoned); returns their hashes."""
+        now = time.time() if now is None else now
+        gone = []
+        with self._lock:
+            for mp in self.uploads.glob("*.meta.json"):
+                sha = mp.name.split(".", 1)[0]
+                part = self._part(sha)
+                try:
+                    last = max(mp.stat().st_mtime,
+                               part.stat().st_mtime if part.exists() else 0.0)
+                except FileNotFoundError:
+                    continue
+                if now - last > max_age_s:
+                    self._discard(sha)
+                    gone.append(sha)
+        return gone

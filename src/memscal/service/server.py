@@ -4,9 +4,17 @@ upload store and worker processes (memscal.service.worker), at most ``workers`` 
 the rest queued in submission order.
 
 Durability: an upload chunk is acknowledged after fsync, a job after its row is committed,
-a result is committed with the job's ``done`` state in one transaction; a job found
-``running`` at start (the service was killed) is queued again. Bad requests get an error
-reply (JSON ``{"error", "code", "detail"}``) and the service keeps serving.
+a result is committed with the job's ``done`` state in one transaction (only while the
+job is still running: a cancel that came first wins); a job found ``running`` at start
+(the service was killed) is queued again, as is a job whose worker died without a report
+(killed, out of memory), up to ``max_attempts`` runs. Bad requests get an error reply
+(JSON ``{"error", "code", "detail"}``, no server paths) and the service keeps serving.
+
+Faults of its own storage: a full disk or a database error while a job runs fails that
+job with the reason and frees its slot; where even that cannot be written, the ending is
+kept in memory and written as soon as the store takes writes again (the scheduler
+retries it), so the queue never stalls. A second process serving the same instance id
+(a copied data folder) is refused at start.
 
 Public names: Service.
 """
@@ -15,11 +23,14 @@ from __future__ import annotations
 
 import ctypes
 import json
+import math
 import os
 import signal
+import sqlite3
 import subprocess
 import sys
 import threading
+import time
 import traceback
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
@@ -33,7 +44,7 @@ from memscal.service import api
 from memscal.service.api import RequestError
 from memscal.service.config import ServiceConfig, zenoh_config
 from memscal.service.jobstore import STATES, JobStore
-from memscal.service.logstore import LogStore
+from memscal.service.logstore import LogStore, storage_error
 from memscal.service.worker import SMOOTHER_OPTIONS
 
 _PR_SET_PDEATHSIG = 1
@@ -55,7 +66,16 @@ def _worker_preexec() -> None:
         pass  # not Linux: the worker still stops on a broken stdout pipe
 
 
-def _int_param(params: dict, name: str, default: int | None = None, low: int = 0) -> int:
+#: Room above max_chunk_bytes in the transport's largest message: the request's key,
+#: selector and framing.
+RX_MARGIN_BYTES = 64 << 10
+
+#: Largest ``limit`` of a listing (jobs, history).
+MAX_LIST_LIMIT = 10000
+
+
+def _int_param(params: dict, name: str, default: int | None = None, low: int = 0,
+               high: int = 1 << 62) -> int:
     raw = params.get(name)
     if raw is None:
         if default is None:
@@ -66,9 +86,9 @@ def _int_param(params: dict, name: str, default: int | None = None, low: int = 0
     except ValueError:
         raise RequestError(f"selector parameter {name}={raw!r} is not an integer",
                            "bad_selector") from None
-    if value < low:
-        raise RequestError(f"selector parameter {name}={value} must be >= {low}",
-                           "bad_selector")
+    if not low <= value <= high:
+        raise RequestError(f"selector parameter {name}={value} must be within {low}.."
+                           f"{high}", "bad_selector")
     return value
 
 
@@ -89,15 +109,18 @@ def _check_options(options: Any) -> dict:
         v = options[name]
         ok = (isinstance(v, bool) if typ is bool else isinstance(v, str) if typ is str
               else isinstance(v, int | float) and not isinstance(v, bool))
-        if not ok or (typ is int and int(v) != v):
-            raise RequestError(f"submit: option {name} must be a {typ.__name__}, got {v!r}",
-                               "bad_payload")
+        if ok and typ in (int, float):
+            ok = math.isfinite(v) and (typ is float or int(v) == v)
+        if not ok:
+            raise RequestError(f"submit: option {name} must be a finite {typ.__name__}, got "
+                               f"{v!r}", "bad_payload")
     dt = options.get("keyframe_dt_s", 1.0)
     if not 0.05 <= dt <= 60.0:
         raise RequestError(f"submit: option keyframe_dt_s={dt} s is outside 0.05..60 s",
                            "bad_payload")
-    if options.get("chunk_keyframes", 1) < 1:
-        raise RequestError("submit: option chunk_keyframes must be >= 1", "bad_payload")
+    if not 1 <= options.get("chunk_keyframes", 1) <= 100000:
+        raise RequestError("submit: option chunk_keyframes must be within 1..100000",
+                           "bad_payload")
     if options.get("final_solver", "isam2") not in ("isam2", "lm"):
         raise RequestError("submit: option final_solver must be 'isam2' or 'lm'",
                            "bad_payload")
@@ -191,6 +214,8 @@ class Service:
         self._running: dict[str, _Running] = {}
         self._workers: list[_Worker] = []
         self._stop = threading.Event()
+        # job endings the store could not take (a full disk): written when it can again
+        self._unwritten: dict[str, tuple[str, str]] = {}
         self._pool = ThreadPoolExecutor(max_workers=8, thread_name_prefix="query")
         self.session = None
 
@@ -205,6 +230,9 @@ class Service:
             self._log(f"job {job_id} was interrupted {self.cfg.max_attempts} times: failed")
         listen, connect = self.cfg.endpoints()
         zcfg = zenoh_config(listen, connect, self.cfg.zenoh_config)
+        # a message larger than a chunk is dropped by the transport before it is taken in
+        zcfg.insert_json5("transport/link/rx/max_message_size",
+                          str(self.cfg.max_chunk_bytes + RX_MARGIN_BYTES))
         try:
             self.session = zenoh.open(zcfg)
         except Exception as exc:
@@ -212,6 +240,8 @@ class Service:
             raise MemscalError(f"cannot open the Zenoh session (listen {listen or 'as in '}"
                                f"{'' if listen else self.cfg.zenoh_config}, connect "
                                f"{connect or '-'}): {why}") from None
+        self._refuse_a_twin()
+        self._expire_uploads()
         self._queryable = self.session.declare_queryable(api.key(self.instance, "**"),
                                                          self._on_query)
         self._token = self.session.liveliness().declare_token(
@@ -224,6 +254,31 @@ class Service:
                   + (f", connected to {', '.join(connect)}" if connect else "")
                   + f"; data in {self.data}; {self.cfg.workers} worker(s)")
         return self
+
+    #: Seconds a start waits for another process's token of the same instance id.
+    TWIN_WAIT_S = 1.0
+
+    def _refuse_a_twin(self) -> None:
+        """Refuse to start where another process already serves this instance id (a copied
+        data folder would run every job twice and split the units' results)."""
+        try:
+            replies = list(self.session.liveliness().get(api.instance_token(self.instance),
+                                                         timeout=self.TWIN_WAIT_S))
+        except Exception:        # no liveliness answer at all: nobody else
+            replies = []
+        if any(r.ok is not None for r in replies):
+            self.session.close()
+            self.jobs.close()
+            self._lock_file.close()
+            raise MemscalError(f"instance id {self.instance!r} is already served by another "
+                               "memscal serve on this network (a copied data folder?): give "
+                               "this one its own id with --instance")
+
+    def _expire_uploads(self) -> None:
+        for sha in self.files.expire(self.cfg.upload_expiry_s):
+            self._log(f"upload {sha[:12]} abandoned for {self.cfg.upload_expiry_s:.0f} s: "
+                      "deleted")
+        self._expired_at = time.monotonic()
 
     def serve_forever(self) -> None:
         for sig in (signal.SIGTERM, signal.SIGINT):
@@ -260,9 +315,16 @@ class Service:
         """Start queued jobs on idle workers (spawned here, up to ``workers``: a worker's
         death signal is tied to the thread that started it, this one)."""
         while not self._stop.is_set():
+            self._write_endings()
+            if time.monotonic() - self._expired_at > 3600.0:
+                self._expire_uploads()
             with self._cond:
-                job = (self.jobs.next_queued() if len(self._running) < self.cfg.workers
-                       else None)
+                try:
+                    job = (self.jobs.next_queued() if len(self._running) < self.cfg.workers
+                           else None)
+                except sqlite3.Error as exc:
+                    self._log(f"job store unreadable ({exc}); retrying")
+                    job = None
                 worker = None
                 if job is not None:
                     worker = next((w for w in self._workers if w.run is None
@@ -272,7 +334,11 @@ class Service:
                 if worker is None:
                     self._cond.wait(timeout=1.0)
                     continue
-                self._assign(worker, job)
+                try:
+                    self._assign(worker, job)
+                except (sqlite3.Error, OSError) as exc:   # a full disk: the job waits
+                    self._log(f"job {job['id']} not started ({exc}); retrying")
+                    self._cond.wait(timeout=1.0)
 
     def _spawn(self) -> _Worker:
         logs = self.data / "logs"
@@ -331,7 +397,11 @@ class Service:
             run.reported = True
             if "progress" in msg:
                 p = msg["progress"]
-                self.jobs.set_progress(job_id, p["phase"], p["fraction"], p.get("partial"))
+                try:
+                    self.jobs.set_progress(job_id, p["phase"], p["fraction"],
+                                           p.get("partial"))
+                except sqlite3.Error as exc:   # a full disk: the job goes on, unrecorded
+                    self._log(f"job {job_id}: progress not stored ({exc})")
                 self._publish(job_id, {"job": job_id, "state": "running", **p})
             elif "done" in msg or "error" in msg:
                 worker.retiring = bool(msg.get("recycle"))
@@ -352,12 +422,17 @@ class Service:
         """Record how a run ended (``rc``: the worker's exit status if it died) and free
         its worker."""
         job_id = run.job["id"]
-        state, error = self._conclude(run, rc)
-        with self._cond:
-            self._running.pop(job_id, None)
-            if run.worker.run is run:
-                run.worker.run = None
-            self._cond.notify_all()
+        try:
+            state, error = self._conclude(run, rc)
+        except sqlite3.Error as exc:     # the result could not be stored
+            state, error = self._fail(job_id, f"the service could not record the job's end "
+                                              f"({exc})")
+        finally:
+            with self._cond:
+                self._running.pop(job_id, None)
+                if run.worker.run is run:
+                    run.worker.run = None
+                self._cond.notify_all()
         if state is not None:
             self._publish(job_id, {"job": job_id, "state": state, "phase": state,
                                    "fraction": 1.0 if state == "done" else None,
@@ -382,15 +457,47 @@ class Service:
                 cmp = (Path(run.done["compare"]).read_text(encoding="utf-8")
                        if run.done.get("compare") else None)
             except OSError as exc:
-                return self._fail(job_id, f"result files unreadable: {exc}")
-            self.jobs.finish_job(job_id, run.job["unit"], coeffs, cmp)
+                return self._fail(job_id, f"result files unreadable ({exc.strerror})")
+            if not self.jobs.finish_job(job_id, run.job["unit"], coeffs, cmp):
+                return None, None        # cancelled while its result came in
             return "done", None
-        return self._fail(job_id, run.error or f"worker exited with status {rc} (see "
-                                                f"{run.worker.log_path})")
+        if run.error is None:
+            # died without a report (killed, out of memory): another worker tries again
+            why = f"its worker died (exit status {rc}; see logs/workers.log)"
+            if self.jobs.retry_or_fail(job_id, self.cfg.max_attempts, why):
+                self._log(f"job {job_id}: {why}; queued again")
+                return None, None
+            return "failed", f"{why} ({self.cfg.max_attempts} attempts)"
+        return self._fail(job_id, run.error)
 
     def _fail(self, job_id: str, error: str) -> tuple[str, str]:
-        self.jobs.end_job(job_id, "failed", error)
+        error = self._scrub(error)
+        try:
+            self.jobs.end_job(job_id, "failed", error)
+        except sqlite3.Error as exc:     # a full disk: recorded once it takes writes again
+            self._log(f"job {job_id}: its failure is not stored yet ({exc})")
+            with self._cond:
+                self._unwritten[job_id] = ("failed", error)
         return "failed", error
+
+    def _scrub(self, text: str) -> str:
+        """A message without the service's own paths (the data folder is ``<data>``)."""
+        for root in {str(self.data.resolve()), str(self.data)}:
+            text = text.replace(root, "<data>")
+        return text
+
+    def _write_endings(self) -> None:
+        """Write the job endings the store refused before (see the module docstring)."""
+        with self._cond:
+            pending = dict(self._unwritten)
+        for job_id, (state, error) in pending.items():
+            try:
+                self.jobs.end_job(job_id, state, error)
+            except sqlite3.Error:
+                return                    # still refused: next round
+            with self._cond:
+                self._unwritten.pop(job_id, None)
+            self._log(f"job {job_id} {state} (recorded late): {error}")
 
     # ------------------------------------------------------------------ queries
     def _on_query(self, query) -> None:
@@ -412,6 +519,17 @@ class Service:
             self._reply_err(query, str(exc), exc.code, exc.detail)
         except MemscalError as exc:
             self._reply_err(query, str(exc), "bad_request", None)
+        except OSError as exc:
+            self._log(f"storage error answering {key}: {exc}")
+            err = storage_error(exc, "answer")
+            self._reply_err(query, str(err), err.code, None)
+        except sqlite3.OperationalError as exc:
+            self._log(f"job store error answering {key}: {exc}")
+            full = "full" in str(exc)
+            self._reply_err(query, "the service could not answer: its job store "
+                            + ("disk is full" if full else f"failed ({exc})")
+                            + "; nothing was changed, try again later",
+                            "storage_full" if full else "storage", None)
         except Exception as exc:
             self._log(f"internal error answering {key}:\n{traceback.format_exc()}")
             self._reply_err(query, f"internal error: {type(exc).__name__}: {exc}", "internal",
@@ -419,8 +537,8 @@ class Service:
 
     def _reply_err(self, query, message: str, code: str, detail) -> None:
         try:
-            query.reply_err(api.encode({"error": message, "code": code, "detail": detail,
-                                        "instance": self.instance}))
+            query.reply_err(api.encode({"error": self._scrub(message), "code": code,
+                                        "detail": detail, "instance": self.instance}))
         except Exception as exc:
             self._log(f"error reply not sent ({exc})")
 
@@ -453,7 +571,8 @@ class Service:
                                        f"{', '.join(STATES)}", "bad_selector")
                 unit = params.get("unit")
                 jobs = self.jobs.list_jobs(state, unit and api.check_name(unit, "unit"),
-                                           _int_param(params, "limit", 100, low=1))
+                                           _int_param(params, "limit", 100, low=1,
+                                                      high=MAX_LIST_LIMIT))
                 return {"instance": self.instance,
                         "jobs": [{k: v for k, v in j.items() if k not in ("partial", "options")}
                                  for j in jobs]}
@@ -517,11 +636,17 @@ class Service:
                                "(upload/begin, chunk, finish)", "unknown_log")
         unit = api.check_name(req.get("unit"), "unit serial")
         logged = row["details"].get("unit_serial") or ""
-        if logged and logged != unit and not req.get("allow_unit_mismatch"):
+        mismatch_ok = req.get("allow_unit_mismatch", False)
+        if not isinstance(mismatch_ok, bool):
+            raise RequestError(f"submit: allow_unit_mismatch must be true or false, got "
+                               f"{mismatch_ok!r}", "bad_payload")
+        if logged and logged != unit and not mismatch_ok:
             raise RequestError(f"submit: the log is of unit {logged!r}, not {unit!r} "
                                "(set allow_unit_mismatch to submit it anyway)", "unit_mismatch")
         options = _check_options(req.get("options") or {})
         kind = req.get("kind", "calibrate")
+        if not isinstance(kind, str):
+            raise RequestError(f"submit: kind must be a string, got {kind!r}", "bad_payload")
         est = req.get("estimates_sha256")
         if est is not None:
             erow = self.jobs.file(est) if isinstance(est, str) else None
@@ -597,7 +722,8 @@ class Service:
         return self._status(self.jobs.job(job_id))
 
     def _unit_request(self, serial: str, what: str, params: dict) -> dict:
-        limit = 1 if what == "latest" else _int_param(params, "limit", 100, low=1)
+        limit = 1 if what == "latest" else _int_param(params, "limit", 100, low=1,
+                                                      high=MAX_LIST_LIMIT)
         rows = self.jobs.unit_results(serial, limit)
         if not rows:
             raise RequestError(f"no coefficients for unit {serial!r} on instance "
