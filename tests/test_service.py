@@ -25,6 +25,7 @@ from service_helpers import (
     connected_client,
     free_port,
     pid_alive,
+    plain_router,
     running_service,
     short_drive,
     wait_for,
@@ -379,18 +380,24 @@ def test_twenty_clients_submit_at_once(tmp_path):
         svc.stop()
 
 
-def test_two_instances_behind_one_endpoint(tmp_path):
-    """Two service instances, the second connected to the first (peer to peer): a client
-    that knows only the first endpoint finds both by liveliness, submits to the second
-    one and queries jobs and units across both."""
+def test_two_instances_behind_one_router(tmp_path):
+    """Two service instances, each a client of one router: a client that knows only the
+    router finds both by liveliness, submits to the second one and queries jobs and units
+    across both. (As peers of one another they would not meet: on the embedded default an
+    instance takes no other session's instance declarations, config.serving_guard.)"""
     a = ServiceProcess(tmp_path / "a", instance="svc-a", config=SERVICE_CONFIG)
     b = ServiceProcess(tmp_path / "b", instance="svc-b", config=SERVICE_CONFIG)
+    with plain_router() as router:
+        _run_two_instances(a, b, router, tmp_path)
+
+
+def _run_two_instances(a, b, router, tmp_path):
     try:
+        a.connect = b.connect = router
         a.start()
-        b.connect = a.endpoint
         b.start()
         log = write_drive(tmp_path / "two.mcap", short_drive(60.0, 60.0), "SIM-TWO")
-        with Client([a.endpoint]) as c:
+        with Client([router]) as c:
             wait_for(lambda: c.instances() == ["svc-a", "svc-b"], 15, "both instances")
             ja = c.submit_stored(c.upload(log, instance="svc-a", chunk_bytes=CHUNK)["sha256"],
                                  "SIM-TWO", instance="svc-a")

@@ -214,6 +214,39 @@ def test_a_twin_instance_is_refused(service, tmp_path):
     assert f"instance id '{service.instance}' is already served" in r.stderr
 
 
+def test_a_rogue_session_cannot_pose_as_an_instance(client, service, tmp_path):
+    """On the embedded default a session that declares an instance token and answers under
+    the instance keys (its own and the real instance's) is refused by the service's access
+    control: it never receives a query, does not appear among the instances or jobs, and
+    fetch, info and submit reach the real instance only."""
+    import sys
+
+    from service_helpers import ROOT
+
+    heard = tmp_path / "heard.log"
+    heard.touch()
+    rogue = subprocess.Popen([sys.executable, str(ROOT / "tests" / "service_helpers.py"),
+                              "rogue", service.endpoint, service.instance, str(heard)],
+                             stdout=subprocess.PIPE, text=True)
+    try:
+        assert rogue.stdout.readline().strip() == "ready"
+        log = write_drive(tmp_path / "rogue.mcap", short_drive(), "SIM-ROGUE")
+        time.sleep(1.0)                              # the rogue's declarations propagate
+        with connected_client(service) as victim:
+            assert victim.instances() == [service.instance]
+            assert victim.pick_instance() == service.instance
+            job = victim.submit(log, unit="SIM-ROGUE", chunk_bytes=CHUNK)
+            assert job["instance"] == service.instance
+            assert victim.wait(job["id"], timeout_s=120)["state"] == "done"
+            latest = victim.latest("SIM-ROGUE")
+            assert latest["job"] == job["id"] and latest["instance"] == service.instance
+            assert "forged" not in {j["id"] for j in victim.jobs()}
+        assert heard.read_text() == "", heard.read_text()
+    finally:
+        rogue.kill()
+        rogue.wait()
+
+
 def _mount_tmpfs(path: Path, size_mb: int) -> None:
     path.mkdir(parents=True)
     r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size_mb}m", "tmpfs",

@@ -6,7 +6,7 @@ scouting off, data in ./memscal-data, one worker process. ``zenoh_config`` names
 JSON5 configuration file (TLS/mTLS, access control, routers: deploy/); ``listen`` and
 ``connect``, when set, override its endpoints.
 
-Public names: ServiceConfig, load_config, zenoh_config, DEFAULT_ENDPOINT.
+Public names: ServiceConfig, load_config, zenoh_config, serving_guard, DEFAULT_ENDPOINT.
 """
 
 from __future__ import annotations
@@ -82,6 +82,27 @@ def load_config(path: str | os.PathLike | None) -> ServiceConfig:
         return ServiceConfig(**doc).check()
     except MemscalError as exc:
         raise MemscalError(f"{path}: {exc}") from None
+
+
+def serving_guard() -> dict:
+    """Zenoh access control of a service session on the embedded default (no Zenoh file):
+    no session reaching it over any of this host's interfaces may declare a queryable or
+    a liveliness token under memscal/**, so nobody else can pose as an instance to the
+    clients it serves (answer their queries, receive their uploads, appear in ``jobs``).
+    Several instances on the embedded default therefore meet through a router (each
+    instance a client of it), not as peers of one another; deploy/ configures certificate
+    roles instead."""
+    import socket
+
+    return {"enabled": True, "default_permission": "allow",
+            "rules": [{"id": "only this instance serves", "permission": "deny",
+                       "flows": ["ingress"], "messages": ["declare_queryable",
+                                                          "liveliness_token"],
+                       "key_exprs": ["memscal/**"]}],
+            "subjects": [{"id": "every remote session",
+                          "interfaces": [name for _, name in socket.if_nameindex()]}],
+            "policies": [{"rules": ["only this instance serves"],
+                          "subjects": ["every remote session"]}]}
 
 
 def zenoh_config(listen: list[str] | None = None, connect: list[str] | None = None,

@@ -42,7 +42,7 @@ from memscal.errors import MemscalError
 from memscal.graph.config import ADAPT_CHOICES
 from memscal.service import api
 from memscal.service.api import RequestError
-from memscal.service.config import ServiceConfig, zenoh_config
+from memscal.service.config import ServiceConfig, serving_guard, zenoh_config
 from memscal.service.jobstore import STATES, JobStore
 from memscal.service.logstore import LogStore, storage_error
 from memscal.service.worker import SMOOTHER_OPTIONS
@@ -223,16 +223,19 @@ class Service:
     def start(self) -> Service:
         import zenoh
 
+        listen, connect = self.cfg.endpoints()
+        self._refuse_a_twin(listen, connect)
         again, failed = self.jobs.requeue_interrupted(self.cfg.max_attempts)
         for job_id in again:
             self._log(f"job {job_id} was interrupted: queued again")
         for job_id in failed:
             self._log(f"job {job_id} was interrupted {self.cfg.max_attempts} times: failed")
-        listen, connect = self.cfg.endpoints()
         zcfg = zenoh_config(listen, connect, self.cfg.zenoh_config)
         # a message larger than a chunk is dropped by the transport before it is taken in
         zcfg.insert_json5("transport/link/rx/max_message_size",
                           str(self.cfg.max_chunk_bytes + RX_MARGIN_BYTES))
+        if not self.cfg.zenoh_config:
+            zcfg.insert_json5("access_control", json.dumps(serving_guard()))
         try:
             self.session = zenoh.open(zcfg)
         except Exception as exc:
@@ -240,7 +243,6 @@ class Service:
             raise MemscalError(f"cannot open the Zenoh session (listen {listen or 'as in '}"
                                f"{'' if listen else self.cfg.zenoh_config}, connect "
                                f"{connect or '-'}): {why}") from None
-        self._refuse_a_twin()
         self._expire_uploads()
         self._queryable = self.session.declare_queryable(api.key(self.instance, "**"),
                                                          self._on_query)
@@ -258,18 +260,26 @@ class Service:
     #: Seconds a start waits for another process's token of the same instance id.
     TWIN_WAIT_S = 1.0
 
-    def _refuse_a_twin(self) -> None:
+    def _refuse_a_twin(self, listen, connect) -> None:
         """Refuse to start where another process already serves this instance id (a copied
-        data folder would run every job twice and split the units' results)."""
+        data folder would run every job twice and split the units' results). Asked over a
+        client session of the same endpoints: the service's own session does not take
+        other sessions' instance tokens on the embedded default (config.serving_guard)."""
+        if not (connect or self.cfg.zenoh_config):
+            return                       # connected to nobody yet: a twin finds us instead
+        import zenoh
+
         try:
-            replies = list(self.session.liveliness().get(api.instance_token(self.instance),
-                                                         timeout=self.TWIN_WAIT_S))
-        except Exception:        # no liveliness answer at all: nobody else
-            replies = []
+            probe = zenoh.open(zenoh_config([], connect, self.cfg.zenoh_config,
+                                            mode="client"))
+        except Exception:                # unreachable: the service's own open says so
+            return
+        try:
+            replies = list(probe.liveliness().get(api.instance_token(self.instance),
+                                                  timeout=self.TWIN_WAIT_S))
+        finally:
+            probe.close()
         if any(r.ok is not None for r in replies):
-            self.session.close()
-            self.jobs.close()
-            self._lock_file.close()
             raise MemscalError(f"instance id {self.instance!r} is already served by another "
                                "memscal serve on this network (a copied data folder?): give "
                                "this one its own id with --instance")
