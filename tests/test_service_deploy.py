@@ -2,7 +2,9 @@
 configuration loads, and the single-host mTLS + access-control set-up (deploy/peer-mtls.json5
 with certificates from deploy/make-certs.sh) works end to end with real processes: a laptop
 certificate submits and fetches, an onboard certificate fetches but cannot submit, a client
-without a certificate cannot connect.
+without a certificate cannot connect, and a rogue posing as an instance with any
+certificate but the service role's (onboard, laptop, an unlisted name) hears no query and
+is seen by no client.
 
 The systemd units pass `systemd-analyze verify` (with ExecStart pointed at binaries that
 exist here). deploy/zenohd.json5 runs as the router of a service and its clients, in zenohd
@@ -71,8 +73,43 @@ def certs(tmp_path_factory):
         pytest.skip("openssl is not installed: cannot make test certificates")
     out = tmp_path_factory.mktemp("tls")
     subprocess.run(["sh", str(DEPLOY / "make-certs.sh"), str(out), "localhost", "laptop",
-                    "onboard"], check=True, capture_output=True)
+                    "onboard", "mallory"], check=True, capture_output=True)
     return out
+
+
+ROGUE_NAMES = ("onboard", "laptop", "mallory")
+
+
+def _start_rogues(endpoint: str, victim: str, certs: Path, tmp_path: Path) -> list:
+    """A rogue (service_helpers.py rogue) per certificate name of ROGUE_NAMES, as Zenoh
+    clients of endpoint posing as an instance and answering under the victim's keys."""
+    import sys
+
+    rogues = []
+    laptop = (DEPLOY / "client-laptop.json5").read_text().replace("/etc/memscal/tls",
+                                                                   str(certs))
+    for name in ROGUE_NAMES:
+        cfg = tmp_path / f"rogue-{name}.json5"
+        cfg.write_text(laptop.replace("laptop.pem", f"{name}.pem")
+                       .replace("laptop-key.pem", f"{name}-key.pem"))
+        heard = tmp_path / f"heard-{name}.log"
+        heard.touch()
+        proc = subprocess.Popen([sys.executable, str(ROOT / "tests" / "service_helpers.py"),
+                                 "rogue", endpoint, victim, str(heard), str(cfg)],
+                                stdout=subprocess.PIPE, text=True)
+        rogues.append((name, proc, heard))
+    for name, proc, _ in rogues:
+        assert proc.stdout.readline().strip() == "ready", name
+    return rogues
+
+
+def _assert_rogues_unheard(rogues: list, client: Client, victim: str) -> None:
+    assert client.instances() == [victim]
+    assert "forged" not in {j["id"] for j in client.jobs()}
+    for name, proc, heard in rogues:
+        proc.kill()
+        proc.wait()
+        assert heard.read_text() == "", (name, heard.read_text())
 
 
 def test_mtls_and_access_control(certs, tmp_path):
@@ -82,12 +119,16 @@ def test_mtls_and_access_control(certs, tmp_path):
     laptop_cfg = str(_localize("client-laptop.json5", certs, tmp_path))
     onboard_cfg = str(_localize("client-onboard.json5", certs, tmp_path))
     log = write_drive(tmp_path / "tls.mcap", short_drive(60.0, 60.0), "SIM-TLS")
+    rogues = []
     try:
         svc.start()
+        rogues = _start_rogues(svc.endpoint, "svc-tls", certs, tmp_path)
         with Client([svc.endpoint], laptop_cfg, timeout_s=30) as laptop:
             wait_for(lambda: "svc-tls" in laptop.instances(), 10, "the instance over TLS")
             job = laptop.submit(log, "SIM-TLS")
             assert laptop.wait(job["id"], timeout_s=60)["state"] == "done"
+            assert laptop.latest("SIM-TLS")["job"] == job["id"]
+            _assert_rogues_unheard(rogues, laptop, "svc-tls")
         with Client([svc.endpoint], onboard_cfg, timeout_s=3) as onboard:
             assert onboard.latest("SIM-TLS")["job"] == job["id"]
             with pytest.raises(ServiceError) as denied:   # access control drops the query
@@ -107,6 +148,8 @@ def test_mtls_and_access_control(certs, tmp_path):
                 c.info("svc-tls")
         assert refused.value.code in ("unreachable", "no_service")
     finally:
+        for _, proc, _ in rogues:
+            proc.kill()
         svc.stop()
 
 
@@ -166,12 +209,15 @@ def test_service_behind_router_with_mtls(router_kind, certs, tmp_path):
 
         wait_for(accepting, 30, "zenohd to listen")
         svc.start()
+        rogues = _start_rogues(router_ep, "svc-routed", certs, tmp_path)
         logf = write_drive(tmp_path / "routed.mcap", short_drive(60.0, 60.0), "SIM-ROUTED")
         laptop_cfg = str(_localize("client-laptop.json5", certs, tmp_path))
         with Client([router_ep], laptop_cfg, timeout_s=30) as laptop:
             wait_for(lambda: "svc-routed" in laptop.instances(), 15, "the instance via zenohd")
             job = laptop.submit(logf, "SIM-ROUTED")
             assert laptop.wait(job["id"], timeout_s=90)["state"] == "done"
+            assert laptop.latest("SIM-ROUTED")["job"] == job["id"]
+            _assert_rogues_unheard(rogues, laptop, "svc-routed")
         onboard_cfg = str(_localize("client-onboard.json5", certs, tmp_path))
         with Client([router_ep], onboard_cfg, timeout_s=3) as onboard:
             assert onboard.latest("SIM-ROUTED")["job"] == job["id"]
