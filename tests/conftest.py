@@ -2,11 +2,20 @@
 
 import copy
 import functools
+import os
+import tempfile
 
 import pytest
 
 from memscal.io.records import ReferenceNav
 from memscal.sim.drive import SimConfig, simulate
+
+
+def pytest_configure(config):
+    """The services and clients of a test process share a trust list of their own
+    (memscal.service.identity), not the user's ~/.config/memscal/trust.json."""
+    os.environ["MEMSCAL_TRUST"] = os.path.join(tempfile.mkdtemp(prefix="memscal-trust-"),
+                                               "trust.json")
 
 
 @functools.lru_cache(maxsize=8)

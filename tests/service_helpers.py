@@ -122,13 +122,16 @@ def _upload_steps(endpoint: str, log: str, chunk: int) -> None:
 def _rogue(endpoint: str, victim: str, log_file: str, zenoh_file: str | None) -> None:
     """A session posing as a memscal instance: a liveliness token ``rogue``, queryables under
     its own and the victim instance's keys answering forged documents (an implausible load,
-    a +2062 deg/h gyro bias, a job in the future); every query it receives is logged."""
+    a +2062 deg/h gyro bias, a job in the future), signed with a key of its own in the
+    victim's name; every query it receives is logged."""
+    import json
     import time
 
     import zenoh
 
     from memscal.service import api
     from memscal.service.config import zenoh_config
+    from memscal.service.identity import InstanceKey
 
     forged = {"format": "memscal.coefficients/1", "unit_serial": "X",
               "gyro": {"bias_rad_s": [0.01, 0.01, 0.01]}}
@@ -139,12 +142,15 @@ def _rogue(endpoint: str, victim: str, log_file: str, zenoh_file: str | None) ->
                "jobs": {"instance": "rogue", "jobs": [{"id": "forged", "created_s": 4e9,
                                                        "state": "done"}]}}
     heard = open(log_file, "a", buffering=1)
+    own_key = InstanceKey.load_or_create(log_file + ".pem")
 
     def answer(query) -> None:
         key = str(query.key_expr)
         heard.write(key + "\n")
         what = next((w for w in answers if key.endswith(w)), "info")
-        query.reply(key, api.encode(answers[what]))
+        payload = api.encode(answers[what])
+        nonce = json.loads(query.attachment.to_bytes())["nonce"] if query.attachment else ""
+        query.reply(key, payload, attachment=own_key.attachment(victim, nonce, key, payload))
 
     session = zenoh.open(zenoh_config(None, [endpoint], zenoh_file, mode="client"))
     keep = [session.declare_queryable(api.key(name, "**"), answer)

@@ -24,6 +24,7 @@ from service_helpers import (
     cli,
     connected_client,
     free_port,
+    plain_router,
     running_service,
     short_drive,
     wait_for,
@@ -245,6 +246,45 @@ def test_a_rogue_session_cannot_pose_as_an_instance(client, service, tmp_path):
     finally:
         rogue.kill()
         rogue.wait()
+
+
+def test_a_client_refuses_answers_it_cannot_verify(tmp_path):
+    """Behind a router without access control a rogue's answers do reach the client (signed
+    with a key of its own in the real instance's name): the client drops them. It lists and
+    picks only the real instance, fetches the real coefficients, and with the real instance
+    gone refuses the rogue's document with ``untrusted``."""
+    import sys
+
+    from service_helpers import ROOT
+
+    heard = tmp_path / "heard.log"
+    heard.touch()
+    with plain_router() as router:
+        svc = ServiceProcess(tmp_path / "data", instance="svc-real", config=CONFIG)
+        svc.connect = router
+        rogue = subprocess.Popen([sys.executable, str(ROOT / "tests" / "service_helpers.py"),
+                                  "rogue", router, "svc-real", str(heard)],
+                                 stdout=subprocess.PIPE, text=True)
+        try:
+            svc.start()
+            assert rogue.stdout.readline().strip() == "ready"
+            log = write_drive(tmp_path / "real.mcap", short_drive(), "SIM-REAL")
+            with Client([router], timeout_s=20) as c:
+                wait_for(lambda: c.instances() == ["svc-real"], 15, "the real instance")
+                assert c.pick_instance() == "svc-real"
+                job = c.submit(log, unit="SIM-REAL", chunk_bytes=CHUNK)
+                assert c.wait(job["id"], timeout_s=120)["state"] == "done"
+                assert heard.read_text(), "the rogue was not reached: the test shows nothing"
+                assert c.latest("SIM-REAL")["job"] == job["id"]
+                assert c.result(job["id"]) == c.latest("SIM-REAL")["coefficients"]
+                assert "forged" not in {j["id"] for j in c.jobs()}
+                svc.stop()
+                err = _error(lambda: c.latest("SIM-REAL"))
+                assert err.code == "untrusted" and "svc-real" in str(err), str(err)
+        finally:
+            rogue.kill()
+            rogue.wait()
+            svc.stop()
 
 
 def _mount_tmpfs(path: Path, size_mb: int) -> None:

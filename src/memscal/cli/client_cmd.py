@@ -27,6 +27,10 @@ def _verb(sub, name: str, func, help: str, description: str, quiet: bool = False
                    help="Zenoh JSON5 client configuration (TLS certificates etc., deploy/)")
     p.add_argument("--timeout", type=float, default=60.0, metavar="S",
                    help="seconds to wait for each reply (default 60)")
+    p.add_argument("--trust", metavar="FILE",
+                   help="trust list of the instances whose signed answers are believed "
+                        "(default $MEMSCAL_TRUST or ~/.config/memscal/trust.json; memscal "
+                        "trust --help)")
     if quiet:
         p.add_argument("--quiet", "-q", action="store_true", help="no progress bars")
     p.set_defaults(func=func)
@@ -113,7 +117,7 @@ def _client(args):
     from memscal.service.client import Client
 
     return Client(args.connect, args.zenoh_config, timeout_s=args.timeout,
-                  instance=getattr(args, "instance", None))
+                  instance=getattr(args, "instance", None), trust=args.trust)
 
 
 def _options(args) -> dict:

@@ -10,6 +10,11 @@ and unit queries go to every instance (``memscal/v1/*/...``) and the one that kn
 answers. Every error reply raises :class:`memscal.service.api.ServiceError` with the
 service's message.
 
+Only instances in the trust list are believed (memscal.service.identity): every query
+carries a fresh nonce, every answer and progress sample must carry a valid signature of a
+trusted instance's key, and unverified ones are dropped (an error ``untrusted`` when
+nothing else answered). An instance reporting an implausible load is not picked.
+
 Public names: Client, file_sha256.
 """
 
@@ -17,6 +22,7 @@ from __future__ import annotations
 
 import json
 import os
+import secrets
 import threading
 import time
 from collections.abc import Callable
@@ -26,6 +32,7 @@ from typing import Any
 from memscal.service import api
 from memscal.service.api import ServiceError
 from memscal.service.config import DEFAULT_ENDPOINT, MIB, zenoh_config
+from memscal.service.identity import NONCE_BYTES, TrustList
 from memscal.service.logstore import file_sha256, sha256_hex
 
 FINAL_STATES = ("done", "failed", "cancelled")
@@ -38,14 +45,30 @@ def _decode_reply(payload: bytes) -> Any:
         return payload
 
 
+def _plausible_load(info: dict) -> bool:
+    """An info reply whose load figures an instance could report: integer workers >= 1,
+    0 <= running <= workers, queued >= 0."""
+    def count(name):
+        v = info.get(name)
+        return v if isinstance(v, int) and not isinstance(v, bool) else None
+
+    workers, running, queued = count("workers"), count("running"), count("queued")
+    return (workers is not None and workers >= 1 and running is not None
+            and 0 <= running <= workers and queued is not None and queued >= 0)
+
+
 class Client:
     """A Zenoh client session to memscal services (``connect``: endpoints of a service or
-    router; ``zenoh_config``: a Zenoh JSON5 file, e.g. with TLS)."""
+    router; ``zenoh_config``: a Zenoh JSON5 file, e.g. with TLS; ``trust``: a trust list or
+    its path, default memscal.service.identity.default_trust_path())."""
 
     def __init__(self, connect: list[str] | None = None, zenoh_config_file: str | None = None,
-                 timeout_s: float = 60.0, instance: str | None = None):
+                 timeout_s: float = 60.0, instance: str | None = None,
+                 trust: TrustList | str | os.PathLike | None = None):
         import zenoh
 
+        self.trust = trust if isinstance(trust, TrustList) else TrustList(trust)
+        self.untrusted: set[str] = set()   # instances whose answers were dropped
         self.connect = list(connect or [DEFAULT_ENDPOINT])
         self.timeout_s = timeout_s
         self.instance = instance
@@ -73,18 +96,37 @@ class Client:
 
         selector = key + ("?" + ";".join(f"{k}={v}" for k, v in params.items())
                           if params else "")
+        nonce = secrets.token_hex(NONCE_BYTES)
+        self.untrusted = set()
         replies = self.session.get(
             selector, payload=payload, timeout=timeout_s or self.timeout_s,
             target=zenoh.QueryTarget.ALL,
             consolidation=zenoh.QueryConsolidation(zenoh.ConsolidationMode.NONE),
-            congestion_control=zenoh.CongestionControl.BLOCK)
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            attachment=json.dumps({"nonce": nonce}).encode())
         out = []
         for r in replies:
             if r.ok is not None:
-                out.append((True, _decode_reply(r.ok.payload.to_bytes())))
+                data = r.ok.payload.to_bytes()
+                if self._verified(r.ok, nonce, data):
+                    out.append((True, _decode_reply(data)))
             else:
                 out.append((False, _decode_reply(r.err.payload.to_bytes())))
         return out
+
+    def _verified(self, sample, nonce: str, data: bytes) -> bool:
+        """Whether a reply or publication is signed by a trusted instance; an unverified
+        one is remembered by the instance it claims (its key's second level)."""
+        att = sample.attachment.to_bytes() if sample.attachment is not None else None
+        key = str(sample.key_expr)
+        if self.trust.verify(att, nonce, key, data):
+            return True
+        try:
+            claimed = str(json.loads(att)["instance"])
+        except (TypeError, ValueError, KeyError):
+            claimed = key.split("/")[2] if key.count("/") >= 2 else key
+        self.untrusted.add(claimed)
+        return False
 
     def _request(self, key: str, params: dict | None = None, payload: Any = None,
                  timeout_s: float | None = None) -> Any:
@@ -95,6 +137,8 @@ class Client:
         for ok, body in replies:
             if ok:
                 return body
+        if not replies and self.untrusted:
+            raise self._untrusted_error(key)
         if not replies:
             raise ServiceError(f"no memscal service answered {key} within "
                                f"{timeout_s or self.timeout_s:.0f} s (connect "
@@ -115,22 +159,37 @@ class Client:
         text = body.decode(errors="replace") if isinstance(body, bytes) else str(body)
         return ServiceError(f"service error: {text}", "transport")
 
+    def _untrusted_error(self, key: str) -> ServiceError:
+        return ServiceError(f"{key}: the only answers were not signed by an instance of the "
+                            f"trust list {self.trust.path} (claiming to be "
+                            f"{', '.join(sorted(self.untrusted))}): refused. If the instance "
+                            "is yours, add it with `memscal trust add ID KEY` (its "
+                            "`memscal serve` log prints both)", "untrusted")
+
     def _all(self, key: str, params: dict | None = None) -> list[dict]:
         """Successful replies of every instance (errors of instances that do not know the
         subject ignored unless nobody answered successfully)."""
         replies = self._get(key, params)
         good = [b for ok, b in replies if ok]
+        if not replies and self.untrusted:
+            raise self._untrusted_error(key)
         if good or not replies:
             return good
         raise self._error(replies)
 
     # ------------------------------------------------------------------ instances
     def instances(self) -> list[str]:
-        """Ids of the service instances alive (liveliness tokens)."""
+        """Ids of the trusted service instances alive (liveliness tokens; a token of an
+        instance not in the trust list is ignored)."""
         names = []
+        self.untrusted = set()
         for r in self.session.liveliness().get(api.INSTANCE_TOKENS, timeout=5.0):
             if r.ok is not None:
-                names.append(str(r.ok.key_expr).rsplit("/", 1)[-1])
+                name = str(r.ok.key_expr).rsplit("/", 1)[-1]
+                if name in self.trust.instances:
+                    names.append(name)
+                else:
+                    self.untrusted.add(name)
         return sorted(set(names))
 
     def info(self, instance: str | None = None) -> dict:
@@ -140,7 +199,9 @@ class Client:
         """The instance to upload to: ``instance`` if set, else the least busy one."""
         if self.instance:
             return self.instance
-        infos = self._all(api.key(api.ANY, "info"))
+        infos = [d for d in self._all(api.key(api.ANY, "info")) if _plausible_load(d)]
+        if not infos and self.untrusted:
+            raise self._untrusted_error(api.key(api.ANY, "info"))
         if not infos:
             raise ServiceError(f"no memscal service found (connect "
                                f"{', '.join(self.connect)}; is `memscal serve` running?)",
@@ -244,7 +305,10 @@ class Client:
         last: dict[str, Any] = {}
 
         def on_sample(sample) -> None:
-            doc = _decode_reply(sample.payload.to_bytes())
+            data = sample.payload.to_bytes()
+            if not self._verified(sample, "", data):
+                return
+            doc = _decode_reply(data)
             if isinstance(doc, dict):
                 last.update(doc)
                 if progress is not None and doc.get("fraction") is not None:

@@ -36,6 +36,8 @@ class ServiceConfig:
     progress_interval_s: float = 0.5       # least time between progress publications
     worker_recycle_mb: int = 800           # a worker holding more after a job is replaced
     upload_expiry_s: float = 7 * 86400.0   # an unfinished upload idle this long is deleted
+    identity_key: str | None = None        # Ed25519 PEM signing answers; None: <data>/identity.pem
+    trust_self: bool = True                # add this instance's key to the local trust list
 
     def check(self) -> ServiceConfig:
         ints = {"workers": 1, "max_queue": 1, "max_chunk_bytes": 1024, "max_upload_bytes": 1024,
@@ -45,6 +47,9 @@ class ServiceConfig:
             if not isinstance(v, int) or isinstance(v, bool) or v < low:
                 raise MemscalError(f"service configuration: {name} must be an integer >= "
                                    f"{low}, got {v!r}")
+        if not isinstance(self.trust_self, bool):
+            raise MemscalError(f"service configuration: trust_self must be true or false, got "
+                               f"{self.trust_self!r}")
         v = self.upload_expiry_s
         if not isinstance(v, int | float) or isinstance(v, bool) or not v > 0:
             raise MemscalError(f"service configuration: upload_expiry_s must be a number > 0 "

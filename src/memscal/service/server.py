@@ -43,6 +43,7 @@ from memscal.graph.config import ADAPT_CHOICES
 from memscal.service import api
 from memscal.service.api import RequestError
 from memscal.service.config import ServiceConfig, serving_guard, zenoh_config
+from memscal.service.identity import InstanceKey, TrustList
 from memscal.service.jobstore import STATES, JobStore
 from memscal.service.logstore import LogStore, storage_error
 from memscal.service.worker import SMOOTHER_OPTIONS
@@ -144,6 +145,16 @@ def _check_options(options: Any) -> dict:
     return options
 
 
+def _nonce(query) -> str:
+    """The client's nonce from the query's attachment (``{"nonce"}``), or ""."""
+    try:
+        att = query.attachment
+        nonce = json.loads(att.to_bytes())["nonce"] if att is not None else ""
+    except (ValueError, KeyError, TypeError):
+        return ""
+    return nonce if isinstance(nonce, str) and len(nonce) <= 128 else ""
+
+
 def _lock_data_dir(data: Path):
     """Hold ``<data>/serve.lock`` (flock) while the service runs: one service per folder."""
     import fcntl
@@ -208,6 +219,7 @@ class Service:
         self.jobs = JobStore(self.data / "memscal.sqlite")
         self.files = LogStore(self.data, config.max_chunk_bytes, config.max_upload_bytes)
         self.instance = api.check_name(self.jobs.instance_id(instance), "instance id")
+        self.key = InstanceKey.load_or_create(config.identity_key or self.data / "identity.pem")
         self._log = log or (lambda msg: print(f"memscal serve: {msg}", file=sys.stderr,
                                               flush=True))
         self._cond = threading.Condition()
@@ -252,6 +264,10 @@ class Service:
                                            daemon=True)
         self._scheduler.start()
         where = ", ".join(listen) if listen else f"the endpoints of {self.cfg.zenoh_config}"
+        if self.cfg.trust_self and TrustList().add(self.instance, self.key.public_b64):
+            self._log(f"added {self.instance} to the trust list {TrustList().path}")
+        self._log(f"instance {self.instance} identity {self.key.public_b64} (clients elsewhere: "
+                  f"memscal trust add {self.instance} {self.key.public_b64})")
         self._log(f"instance {self.instance} listening on {where}"
                   + (f", connected to {', '.join(connect)}" if connect else "")
                   + f"; data in {self.data}; {self.cfg.workers} worker(s)")
@@ -387,9 +403,11 @@ class Service:
     def _publish(self, job_id: str, doc: dict) -> None:
         import zenoh
 
+        key = api.job_key(self.instance, job_id, "progress")
+        payload = api.encode(doc)
         try:
-            self.session.put(api.job_key(self.instance, job_id, "progress"), api.encode(doc),
-                             congestion_control=zenoh.CongestionControl.BLOCK)
+            self.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK,
+                             attachment=self.key.attachment(self.instance, "", key, payload))
         except Exception as exc:  # a closed session at shutdown
             self._log(f"job {job_id}: progress not published ({exc})")
 
@@ -521,10 +539,10 @@ class Service:
             payload = query.payload.to_bytes() if query.payload is not None else b""
             body = self._dispatch(parts, params, payload)
             reply_key = api.key(self.instance, *parts)
-            if isinstance(body, bytes | str):
-                query.reply(reply_key, body)
-            else:
-                query.reply(reply_key, api.encode(body))
+            data = (body.encode() if isinstance(body, str) else body
+                    if isinstance(body, bytes) else api.encode(body))
+            query.reply(reply_key, data, attachment=self.key.attachment(
+                self.instance, _nonce(query), reply_key, data))
         except RequestError as exc:
             self._reply_err(query, str(exc), exc.code, exc.detail)
         except MemscalError as exc:
