@@ -340,3 +340,44 @@ def test_a_full_disk_fails_the_job_it_hit_and_the_next_one_runs(tmp_path):
     finally:
         svc.stop()
         subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
+
+
+def test_a_failed_fit_never_becomes_the_latest_unless_promoted(tmp_path):
+    store = JobStore(tmp_path / "memscal.sqlite")
+
+    def done(verdict):
+        job = store.create_job("calibrate", "U1", "a" * 64, {}, 10)
+        store.mark_running(job["id"])
+        doc = json.dumps({"report": {"quality": {"verdict": verdict}}})
+        assert store.finish_job(job["id"], "U1", doc, None, verdict)
+        time.sleep(0.01)
+        return job["id"]
+
+    good = done("pass")
+    bad = done("fail")
+    assert [r["job_id"] for r in store.unit_results("U1", 1, latest_only=True)] == [good]
+    assert [r["job_id"] for r in store.unit_results("U1")] == [bad, good]   # history: all
+    assert store.units()[0]["latest_job"] == good
+    store.close()
+    r = cli("promote", bad, "--data", str(tmp_path))
+    assert r.returncode == 0 and f"promoted job {bad}" in r.stdout, r.stderr
+    store = JobStore(tmp_path / "memscal.sqlite")
+    assert store.unit_results("U1", 1, latest_only=True)[0]["job_id"] == bad
+    assert cli("promote", "nosuchjob", "--data", str(tmp_path)).returncode == 2
+
+
+def test_an_older_job_store_is_migrated(tmp_path):
+    import sqlite3
+
+    from memscal.service import jobstore
+
+    db = sqlite3.connect(tmp_path / "memscal.sqlite")
+    db.executescript(jobstore._SCHEMA)    # the first schema: results without verdict, promoted
+    db.execute("INSERT INTO jobs (id, kind, unit, log_sha256, options, state, created_s) "
+               "VALUES ('j1', 'calibrate', 'U1', 'x', '{}', 'done', 1)")
+    db.execute("INSERT INTO results VALUES ('j1', 'U1', 2, '{}', NULL)")
+    db.commit()
+    db.close()
+    store = JobStore(tmp_path / "memscal.sqlite")
+    row = store.unit_results("U1", 1, latest_only=True)[0]
+    assert row["job_id"] == "j1" and row["verdict"] is None and row["promoted"] == 0

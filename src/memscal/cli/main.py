@@ -28,6 +28,7 @@ COMMAND_MODULES = (
     "memscal.cli.serve_cmd",
     "memscal.cli.client_cmd",
     "memscal.cli.trust_cmd",
+    "memscal.cli.promote_cmd",
     "memscal.cli.record_cmd",
     "memscal.cli.import_cmd",
 )

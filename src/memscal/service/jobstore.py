@@ -1,6 +1,10 @@
 """Jobs, results and uploaded files of one service instance in SQLite (WAL journal,
 synchronous=FULL: a row committed is on disk before the service acknowledges it).
 
+A unit's ``latest`` result is its newest one whose verdict (report.quality) is not ``fail``,
+or one an operator promoted (``promote``): a failed fit is kept in the history but never
+replaces what the onboard computers fetch.
+
 Job states: ``queued`` -> ``running`` -> ``done`` | ``failed`` | ``cancelled``. A job found
 ``running`` when the service starts was interrupted by a crash: it is queued again (up to
 ``max_attempts`` runs). A result row and the job's ``done`` state are written in one
@@ -42,6 +46,13 @@ CREATE TABLE IF NOT EXISTS results (
 CREATE INDEX IF NOT EXISTS results_unit ON results (unit, finished_s);
 """
 
+#: Columns added after the first schema: (table, column, declaration); added on open.
+_ADDED_COLUMNS = (("results", "verdict", "TEXT"),
+                  ("results", "promoted", "INTEGER NOT NULL DEFAULT 0"))
+
+#: Results that may be a unit's latest (see the module docstring).
+_LATEST_OK = "(r.verdict IS NULL OR r.verdict != 'fail' OR r.promoted = 1)"
+
 _JOB_COLS = ("id", "kind", "unit", "log_sha256", "options", "state", "phase", "fraction",
              "partial", "error", "attempts", "created_s", "started_s", "finished_s")
 
@@ -60,6 +71,10 @@ class JobStore:
             self._db.execute("PRAGMA journal_mode=WAL")
             self._db.execute("PRAGMA synchronous=FULL")
             self._db.executescript(_SCHEMA)
+            for table, column, decl in _ADDED_COLUMNS:
+                have = {r[1] for r in self._db.execute(f"PRAGMA table_info({table})")}
+                if column not in have:
+                    self._db.execute(f"ALTER TABLE {table} ADD COLUMN {column} {decl}")
 
     def close(self) -> None:
         with self._lock:
@@ -158,7 +173,7 @@ class JobStore:
                      "state='running'", (phase, fraction, json.dumps(partial), job_id))
 
     def finish_job(self, job_id: str, unit: str, coefficients: str,
-                   compare: str | None) -> bool:
+                   compare: str | None, verdict: str | None = None) -> bool:
         """State done and the result row in one transaction, only if the job is still
         running (a cancel that came first wins); returns whether it was stored."""
         now = time.time()
@@ -167,8 +182,9 @@ class JobStore:
                              "finished_s=? WHERE id=? AND state='running'", (now, job_id))
             if cur.rowcount == 0:
                 return False
-            db.execute("INSERT OR REPLACE INTO results VALUES (?,?,?,?,?)",
-                       (job_id, unit, now, coefficients, compare))
+            db.execute("INSERT OR REPLACE INTO results (job_id, unit, finished_s, "
+                       "coefficients, compare, verdict) VALUES (?,?,?,?,?,?)",
+                       (job_id, unit, now, coefficients, compare, verdict))
         return True
 
     def end_job(self, job_id: str, state: str, error: str | None = None) -> bool:
@@ -230,12 +246,26 @@ class JobStore:
         rows = self._query("SELECT * FROM results WHERE job_id=?", (job_id,))
         return dict(rows[0]) if rows else None
 
-    def unit_results(self, unit: str, limit: int | None = None) -> list[dict]:
-        """Results of a unit, newest first (coefficients text included)."""
+    def unit_results(self, unit: str, limit: int | None = None,
+                     latest_only: bool = False) -> list[dict]:
+        """Results of a unit, newest first (coefficients text included); ``latest_only``:
+        only those that may be its latest (not a failed fit, unless promoted)."""
         rows = self._query("SELECT r.*, j.kind, j.log_sha256 FROM results r JOIN jobs j ON "
-                           "j.id = r.job_id WHERE r.unit=? ORDER BY r.finished_s DESC LIMIT ?",
+                           "j.id = r.job_id WHERE r.unit=?"
+                           + (f" AND {_LATEST_OK}" if latest_only else "")
+                           + " ORDER BY r.finished_s DESC LIMIT ?",
                            (unit, -1 if limit is None else limit))
         return [dict(r) for r in rows]
+
+    def promote(self, job_id: str) -> dict:
+        """An operator's choice: a result (even a failed fit) may be its unit's latest, and
+        is the newest from now on. Returns the result row; KeyError if there is none."""
+        with self._transaction() as db:
+            cur = db.execute("UPDATE results SET promoted=1, finished_s=? WHERE job_id=?",
+                             (time.time(), job_id))
+            if cur.rowcount == 0:
+                raise KeyError(job_id)
+        return self.result(job_id)
 
     def units(self) -> list[dict]:
         rows = self._query(
@@ -244,8 +274,9 @@ class JobStore:
         out = []
         for r in rows:
             d = dict(r)
-            latest = self._query("SELECT job_id, finished_s FROM results WHERE unit=? ORDER BY "
-                                 "finished_s DESC LIMIT 1", (d["unit"],))
+            latest = self._query(f"SELECT job_id, finished_s FROM results r WHERE unit=? AND "
+                                 f"{_LATEST_OK} ORDER BY finished_s DESC LIMIT 1",
+                                 (d["unit"],))
             d["latest_job"] = latest[0]["job_id"] if latest else None
             d["latest_finished_s"] = latest[0]["finished_s"] if latest else None
             out.append(d)

@@ -145,6 +145,15 @@ def _check_options(options: Any) -> dict:
     return options
 
 
+def _verdict(coefficients: str) -> str | None:
+    """report.quality.verdict of a coefficients document (None where it has none)."""
+    try:
+        v = json.loads(coefficients)["report"]["quality"]["verdict"]
+    except (ValueError, KeyError, TypeError):
+        return None
+    return v if isinstance(v, str) else None
+
+
 def _nonce(query) -> str:
     """The client's nonce from the query's attachment (``{"nonce"}``), or ""."""
     try:
@@ -486,7 +495,8 @@ class Service:
                        if run.done.get("compare") else None)
             except OSError as exc:
                 return self._fail(job_id, f"result files unreadable ({exc.strerror})")
-            if not self.jobs.finish_job(job_id, run.job["unit"], coeffs, cmp):
+            if not self.jobs.finish_job(job_id, run.job["unit"], coeffs, cmp,
+                                        _verdict(coeffs)):
                 return None, None        # cancelled while its result came in
             return "done", None
         if run.error is None:
@@ -752,12 +762,17 @@ class Service:
     def _unit_request(self, serial: str, what: str, params: dict) -> dict:
         limit = 1 if what == "latest" else _int_param(params, "limit", 100, low=1,
                                                       high=MAX_LIST_LIMIT)
-        rows = self.jobs.unit_results(serial, limit)
+        rows = self.jobs.unit_results(serial, limit, latest_only=what == "latest")
         if not rows:
+            failed = len(self.jobs.unit_results(serial)) if what == "latest" else 0
             raise RequestError(f"no coefficients for unit {serial!r} on instance "
-                               f"{self.instance}", "unknown_unit")
+                               f"{self.instance}" + (f": its {failed} result(s) are failed "
+                                                     "fits (verdict fail); an operator may "
+                                                     "promote one (memscal promote)"
+                                                     if failed else ""), "unknown_unit")
         entries = [{"job": r["job_id"], "finished_s": r["finished_s"], "kind": r["kind"],
                     "log_sha256": r["log_sha256"], "instance": self.instance,
+                    "verdict": r["verdict"], "promoted": bool(r["promoted"]),
                     "coefficients": json.loads(r["coefficients"])} for r in rows]
         return entries[0] if what == "latest" else {"unit": serial, "results": entries}
 
