@@ -73,8 +73,18 @@ def certs(tmp_path_factory):
         pytest.skip("openssl is not installed: cannot make test certificates")
     out = tmp_path_factory.mktemp("tls")
     subprocess.run(["sh", str(DEPLOY / "make-certs.sh"), str(out), "localhost", "laptop",
-                    "onboard", "mallory"], check=True, capture_output=True)
+                    "onboard", "mallory", "laptop2", "ops", "guest"], check=True,
+                   capture_output=True)
     return out
+
+
+def _client_config(certs: Path, tmp_path: Path, name: str) -> str:
+    """deploy/client-laptop.json5 presenting the certificate of ``name``."""
+    text = (DEPLOY / "client-laptop.json5").read_text().replace("/etc/memscal/tls", str(certs))
+    path = tmp_path / f"client-{name}.json5"
+    path.write_text(text.replace("laptop.pem", f"{name}.pem")
+                    .replace("laptop-key.pem", f"{name}-key.pem"))
+    return str(path)
 
 
 ROGUE_NAMES = ("onboard", "laptop", "mallory")
@@ -86,16 +96,12 @@ def _start_rogues(endpoint: str, victim: str, certs: Path, tmp_path: Path) -> li
     import sys
 
     rogues = []
-    laptop = (DEPLOY / "client-laptop.json5").read_text().replace("/etc/memscal/tls",
-                                                                   str(certs))
     for name in ROGUE_NAMES:
-        cfg = tmp_path / f"rogue-{name}.json5"
-        cfg.write_text(laptop.replace("laptop.pem", f"{name}.pem")
-                       .replace("laptop-key.pem", f"{name}-key.pem"))
+        cfg = _client_config(certs, tmp_path, name)
         heard = tmp_path / f"heard-{name}.log"
         heard.touch()
         proc = subprocess.Popen([sys.executable, str(ROOT / "tests" / "service_helpers.py"),
-                                 "rogue", endpoint, victim, str(heard), str(cfg)],
+                                 "rogue", endpoint, victim, str(heard), cfg],
                                 stdout=subprocess.PIPE, text=True)
         rogues.append((name, proc, heard))
     for name, proc, _ in rogues:
@@ -150,6 +156,45 @@ def test_mtls_and_access_control(certs, tmp_path):
     finally:
         for _, proc, _ in rogues:
             proc.kill()
+        svc.stop()
+
+
+def test_roles_and_ownership(certs, tmp_path):
+    """Roles bound to certificate names in the service's configuration: a submitter's job
+    cannot be cancelled by another submitter, only by itself or an operator; a certificate
+    the access control admits but the roles do not name may not even read."""
+    svc_cfg = _localize("peer-mtls.json5", certs, tmp_path)
+    svc_cfg.write_text(svc_cfg.read_text().replace(
+        'cert_common_names: ["laptop", "onboard", "ops"]',
+        'cert_common_names: ["laptop", "onboard", "ops", "laptop2", "guest"]'))
+    roles = {"laptop": "submitter", "laptop2": "submitter", "ops": "operator",
+             "onboard": "reader"}
+    svc = ServiceProcess(tmp_path / "data", instance="svc-roles", scheme="tls",
+                         host="localhost",
+                         config={"zenoh_config": str(svc_cfg), "roles": roles})
+    log = write_drive(tmp_path / "roles.mcap", short_drive(600.0, 120.0), "SIM-ROLES")
+    clients = {}
+    try:
+        svc.start()
+        for name in ("laptop", "laptop2", "ops", "guest"):
+            clients[name] = Client([svc.endpoint], _client_config(certs, tmp_path, name),
+                                   timeout_s=20)
+        laptop, other, ops = clients["laptop"], clients["laptop2"], clients["ops"]
+        wait_for(lambda: "svc-roles" in laptop.instances(), 10, "the instance over TLS")
+        running = laptop.submit(log, "SIM-ROLES")
+        queued = laptop.submit_stored(running["log_sha256"], "SIM-ROLES", instance="svc-roles")
+        assert laptop.status(queued["id"])["owner"] == "laptop"
+        with pytest.raises(ServiceError) as denied:
+            other.cancel(running["id"])
+        assert denied.value.code == "forbidden" and "'laptop'" in str(denied.value)
+        assert ops.cancel(queued["id"])["state"] == "cancelled"
+        assert laptop.cancel(running["id"])["state"] == "cancelled"
+        with pytest.raises(ServiceError) as denied:
+            clients["guest"].status(running["id"])
+        assert denied.value.code == "forbidden" and "no role" in str(denied.value)
+    finally:
+        for c in clients.values():
+            c.close()
         svc.stop()
 
 

@@ -32,7 +32,7 @@ from typing import Any
 from memscal.service import api
 from memscal.service.api import ServiceError
 from memscal.service.config import DEFAULT_ENDPOINT, MIB, zenoh_config
-from memscal.service.identity import NONCE_BYTES, TrustList
+from memscal.service.identity import NONCE_BYTES, ClientIdentity, TrustList
 from memscal.service.logstore import file_sha256, sha256_hex
 
 FINAL_STATES = ("done", "failed", "cancelled")
@@ -68,6 +68,8 @@ class Client:
         import zenoh
 
         self.trust = trust if isinstance(trust, TrustList) else TrustList(trust)
+        # the certificate the session presents also signs each query (who asks)
+        self.identity = ClientIdentity.from_zenoh_config(zenoh_config_file)
         self.untrusted: set[str] = set()   # instances whose answers were dropped
         self.connect = list(connect or [DEFAULT_ENDPOINT])
         self.timeout_s = timeout_s
@@ -98,12 +100,15 @@ class Client:
                           if params else "")
         nonce = secrets.token_hex(NONCE_BYTES)
         self.untrusted = set()
+        att = {"nonce": nonce}
+        if self.identity is not None:
+            att.update(self.identity.fields(nonce, key, payload or b""))
         replies = self.session.get(
             selector, payload=payload, timeout=timeout_s or self.timeout_s,
             target=zenoh.QueryTarget.ALL,
             consolidation=zenoh.QueryConsolidation(zenoh.ConsolidationMode.NONE),
             congestion_control=zenoh.CongestionControl.BLOCK,
-            attachment=json.dumps({"nonce": nonce}).encode())
+            attachment=json.dumps(att).encode())
         out = []
         for r in replies:
             if r.ok is not None:

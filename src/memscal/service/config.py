@@ -19,6 +19,9 @@ from memscal.errors import MemscalError
 from memscal.jsonfile import read_json
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+#: Roles, each allowed what the one before it is: read (status, results, units), submit
+#: (upload, submit, cancel its own jobs), operate (cancel any job).
+ROLES = ("reader", "submitter", "operator")
 MIB = 1 << 20
 
 
@@ -38,6 +41,10 @@ class ServiceConfig:
     upload_expiry_s: float = 7 * 86400.0   # an unfinished upload idle this long is deleted
     identity_key: str | None = None        # Ed25519 PEM signing answers; None: <data>/identity.pem
     trust_self: bool = True                # add this instance's key to the local trust list
+    # certificate common name -> role (reader | submitter | operator); None: no roles, every
+    # session may do everything (the embedded default, one user's host)
+    roles: dict[str, str] | None = None
+    client_ca: str | None = None           # CA of client certificates; None: zenoh_config's
 
     def check(self) -> ServiceConfig:
         ints = {"workers": 1, "max_queue": 1, "max_chunk_bytes": 1024, "max_upload_bytes": 1024,
@@ -50,6 +57,10 @@ class ServiceConfig:
         if not isinstance(self.trust_self, bool):
             raise MemscalError(f"service configuration: trust_self must be true or false, got "
                                f"{self.trust_self!r}")
+        if self.roles is not None and (not isinstance(self.roles, dict) or not all(
+                isinstance(k, str) and v in ROLES for k, v in self.roles.items())):
+            raise MemscalError(f"service configuration: roles must map certificate common "
+                               f"names to one of {', '.join(ROLES)}, got {self.roles!r}")
         v = self.upload_expiry_s
         if not isinstance(v, int | float) or isinstance(v, bool) or not v > 0:
             raise MemscalError(f"service configuration: upload_expiry_s must be a number > 0 "

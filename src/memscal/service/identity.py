@@ -21,7 +21,15 @@ trust list is a JSON file ``{"instances": {"<instance id>": "<base64 Ed25519 pub
 to the trust list of the user running it (the services of one's own host are trusted);
 ``memscal trust add ID KEY`` adds another host's (its log prints the key at start).
 
-Public names: InstanceKey, TrustList, default_trust_path, reply_message, NONCE_BYTES.
+Who asks: a client whose Zenoh session presents a TLS certificate (deploy/) signs each
+query with that certificate's key (``{"t", "cert", "csig"}`` beside the nonce; the message
+``"memscal/v1 request" NUL nonce NUL t NUL query key NUL SHA-256(payload)``). A service with
+``roles`` checks the certificate against its CA, the signature, the time (within
+MAX_REQUEST_SKEW_S) and the nonce (never twice), and takes the certificate's common name as
+the requester: its role decides what it may ask, its name owns the jobs it submits.
+
+Public names: InstanceKey, TrustList, default_trust_path, reply_message, NONCE_BYTES,
+ClientIdentity, RequestVerifier, request_message, MAX_REQUEST_SKEW_S.
 """
 
 from __future__ import annotations
@@ -30,6 +38,8 @@ import base64
 import hashlib
 import json
 import os
+import threading
+import time
 from pathlib import Path
 
 from memscal.errors import MemscalError
@@ -184,3 +194,131 @@ def _public_key(public_b64: str):
         return Ed25519PublicKey.from_public_bytes(base64.b64decode(public_b64, validate=True))
     except (ValueError, TypeError):
         raise MemscalError(f"not a base64 Ed25519 public key: {public_b64!r}") from None
+
+
+# ---------------------------------------------------------------------------- who asks
+_REQUEST_DOMAIN = b"memscal/v1 request"
+#: A signed request older or newer than this (s) against the service's clock is refused.
+MAX_REQUEST_SKEW_S = 300.0
+
+
+def request_message(nonce: str, t: float, key_expr: str, payload: bytes) -> bytes:
+    """The bytes a client signs for one query."""
+    return b"\0".join([_REQUEST_DOMAIN, nonce.encode(), repr(float(t)).encode(),
+                       key_expr.encode(), hashlib.sha256(payload).digest()])
+
+
+def _tls_paths(zenoh_file: str | os.PathLike | None, *names: str) -> list[str | None]:
+    """Paths under transport/link/tls of a Zenoh JSON5 file (None where unset)."""
+    if not zenoh_file:
+        return [None] * len(names)
+    import zenoh
+
+    cfg = zenoh.Config.from_file(str(zenoh_file))
+    return [json.loads(cfg.get_json(f"transport/link/tls/{n}")) for n in names]
+
+
+class ClientIdentity:
+    """A client's certificate (the one its Zenoh TLS session presents) and key, signing its
+    queries so that the service knows who asks (the certificate's common name)."""
+
+    def __init__(self, cert_pem: bytes, private_key):
+        self.cert_pem = cert_pem.decode()
+        self._key = private_key
+
+    @classmethod
+    def from_zenoh_config(cls, zenoh_file: str | os.PathLike | None) -> ClientIdentity | None:
+        """The connect_certificate / connect_private_key of a Zenoh file, or None."""
+        cert, key = _tls_paths(zenoh_file, "connect_certificate", "connect_private_key")
+        if not (cert and key):
+            return None
+        from cryptography.hazmat.primitives import serialization
+
+        try:
+            return cls(Path(cert).read_bytes(),
+                       serialization.load_pem_private_key(Path(key).read_bytes(), None))
+        except (OSError, ValueError, TypeError) as exc:
+            raise MemscalError(f"{zenoh_file}: cannot load the client certificate {cert} "
+                               f"and key {key} ({exc})") from None
+
+    def fields(self, nonce: str, key_expr: str, payload: bytes) -> dict:
+        """The attachment fields ``t``, ``cert``, ``csig`` of one query."""
+        t = time.time()
+        return {"t": t, "cert": self.cert_pem,
+                "csig": _b64(_sign_any(self._key, request_message(nonce, t, key_expr,
+                                                                  payload)))}
+
+
+def _sign_any(key, message: bytes) -> bytes:
+    from cryptography.hazmat.primitives import hashes
+    from cryptography.hazmat.primitives.asymmetric import ec, padding, rsa
+
+    if isinstance(key, rsa.RSAPrivateKey):
+        return key.sign(message, padding.PKCS1v15(), hashes.SHA256())
+    if isinstance(key, ec.EllipticCurvePrivateKey):
+        return key.sign(message, ec.ECDSA(hashes.SHA256()))
+    return key.sign(message)                 # Ed25519 / Ed448
+
+
+def _verify_any(public, sig: bytes, message: bytes) -> None:
+    from cryptography.hazmat.primitives import hashes
+    from cryptography.hazmat.primitives.asymmetric import ec, padding, rsa
+
+    if isinstance(public, rsa.RSAPublicKey):
+        public.verify(sig, message, padding.PKCS1v15(), hashes.SHA256())
+    elif isinstance(public, ec.EllipticCurvePublicKey):
+        public.verify(sig, message, ec.ECDSA(hashes.SHA256()))
+    else:
+        public.verify(sig, message)
+
+
+class RequestVerifier:
+    """The service's check of who asks: a certificate issued by its CA (within its validity),
+    a signature of the query by that certificate's key, a time within MAX_REQUEST_SKEW_S and
+    a nonce not seen before in that window. Yields the certificate's common name."""
+
+    def __init__(self, ca_pem_path: str | os.PathLike):
+        from cryptography import x509
+
+        try:
+            self.ca = x509.load_pem_x509_certificate(Path(ca_pem_path).read_bytes())
+        except (OSError, ValueError) as exc:
+            raise MemscalError(f"{ca_pem_path}: not a readable CA certificate ({exc})") \
+                from None
+        self._seen: dict[str, float] = {}
+        self._lock = threading.Lock()          # queries are answered on several threads
+
+    @classmethod
+    def from_zenoh_config(cls, zenoh_file) -> RequestVerifier | None:
+        (ca,) = _tls_paths(zenoh_file, "root_ca_certificate")
+        return cls(ca) if ca else None
+
+    def common_name(self, att: dict, nonce: str, key_expr: str, payload: bytes,
+                    now: float) -> str | None:
+        """The CN of a validly signed query, or None."""
+        from cryptography import x509
+        from cryptography.exceptions import InvalidSignature
+        from cryptography.x509.oid import NameOID
+
+        try:
+            t = float(att["t"])
+            cert = x509.load_pem_x509_certificate(str(att["cert"]).encode())
+            sig = base64.b64decode(att["csig"], validate=True)
+            cert.verify_directly_issued_by(self.ca)
+            if not cert.not_valid_before_utc.timestamp() <= now \
+                    <= cert.not_valid_after_utc.timestamp():
+                return None
+            _verify_any(cert.public_key(), sig, request_message(nonce, t, key_expr, payload))
+            names = cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)
+        except (KeyError, ValueError, TypeError, InvalidSignature):
+            return None
+        if abs(now - t) > MAX_REQUEST_SKEW_S or not nonce or not names:
+            return None
+        with self._lock:
+            for old in [n for n, seen in self._seen.items()
+                        if now - seen > 2 * MAX_REQUEST_SKEW_S]:
+                del self._seen[old]
+            if nonce in self._seen:
+                return None                      # a replayed query
+            self._seen[nonce] = now
+        return str(names[0].value)

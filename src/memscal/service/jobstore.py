@@ -48,13 +48,14 @@ CREATE INDEX IF NOT EXISTS results_unit ON results (unit, finished_s);
 
 #: Columns added after the first schema: (table, column, declaration); added on open.
 _ADDED_COLUMNS = (("results", "verdict", "TEXT"),
-                  ("results", "promoted", "INTEGER NOT NULL DEFAULT 0"))
+                  ("results", "promoted", "INTEGER NOT NULL DEFAULT 0"),
+                  ("jobs", "owner", "TEXT NOT NULL DEFAULT ''"))
 
 #: Results that may be a unit's latest (see the module docstring).
 _LATEST_OK = "(r.verdict IS NULL OR r.verdict != 'fail' OR r.promoted = 1)"
 
 _JOB_COLS = ("id", "kind", "unit", "log_sha256", "options", "state", "phase", "fraction",
-             "partial", "error", "attempts", "created_s", "started_s", "finished_s")
+             "partial", "error", "attempts", "created_s", "started_s", "finished_s", "owner")
 
 
 class JobStore:
@@ -128,7 +129,7 @@ class JobStore:
 
     # ------------------------------------------------------------------ jobs
     def create_job(self, kind: str, unit: str, log_sha: str, options: dict,
-                   max_active: int) -> dict | None:
+                   max_active: int, owner: str = "") -> dict | None:
         """Persist a queued job; None if ``max_active`` jobs are already queued or running."""
         job_id = uuid.uuid4().hex[:16]
         with self._transaction() as db:
@@ -137,8 +138,8 @@ class JobStore:
             if n >= max_active:
                 return None
             db.execute("INSERT INTO jobs (id, kind, unit, log_sha256, options, state, "
-                       "created_s) VALUES (?,?,?,?,?,'queued',?)",
-                       (job_id, kind, unit, log_sha, json.dumps(options), time.time()))
+                       "created_s, owner) VALUES (?,?,?,?,?,'queued',?,?)",
+                       (job_id, kind, unit, log_sha, json.dumps(options), time.time(), owner))
         return self.job(job_id)
 
     @staticmethod

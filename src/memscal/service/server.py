@@ -42,8 +42,8 @@ from memscal.errors import MemscalError
 from memscal.graph.config import ADAPT_CHOICES
 from memscal.service import api
 from memscal.service.api import RequestError
-from memscal.service.config import ServiceConfig, serving_guard, zenoh_config
-from memscal.service.identity import InstanceKey, TrustList
+from memscal.service.config import ROLES, ServiceConfig, serving_guard, zenoh_config
+from memscal.service.identity import InstanceKey, RequestVerifier, TrustList
 from memscal.service.jobstore import STATES, JobStore
 from memscal.service.logstore import LogStore, storage_error
 from memscal.service.worker import SMOOTHER_OPTIONS
@@ -154,14 +154,38 @@ def _verdict(coefficients: str) -> str | None:
     return v if isinstance(v, str) else None
 
 
-def _nonce(query) -> str:
-    """The client's nonce from the query's attachment (``{"nonce"}``), or ""."""
+def _attachment(query) -> dict:
+    """A query's attachment (``{"nonce"[, "t", "cert", "csig"]}``), {} if none or not JSON."""
     try:
-        att = query.attachment
-        nonce = json.loads(att.to_bytes())["nonce"] if att is not None else ""
-    except (ValueError, KeyError, TypeError):
-        return ""
+        att = json.loads(query.attachment.to_bytes()) if query.attachment is not None else {}
+    except (ValueError, TypeError):
+        return {}
+    return att if isinstance(att, dict) else {}
+
+
+def _nonce(att: dict) -> str:
+    nonce = att.get("nonce", "")
     return nonce if isinstance(nonce, str) and len(nonce) <= 128 else ""
+
+
+class _Requester:
+    """Who asks (a certificate's common name, "" when unknown) and the role it has."""
+
+    def __init__(self, name: str, role: str | None):
+        self.name, self.role = name, role
+
+
+#: The role a request needs (anything else is a read).
+_NEEDS = {"upload": "submitter", "submit": "submitter", "cancel": "submitter"}
+
+
+def _authorize(who: _Requester, parts: list[str]) -> None:
+    need = _NEEDS.get(parts[0] if parts[0] != "job" else parts[-1], "reader")
+    if who.role is None or ROLES.index(who.role) < ROLES.index(need):
+        name = f"certificate {who.name!r}" if who.name else "an unsigned or unverified query"
+        raise RequestError(f"{'/'.join(parts)}: {name} "
+                           f"{'has no role' if who.role is None else 'is a ' + who.role}"
+                           f" here; this needs the {need} role", "forbidden")
 
 
 def _lock_data_dir(data: Path):
@@ -229,6 +253,13 @@ class Service:
         self.files = LogStore(self.data, config.max_chunk_bytes, config.max_upload_bytes)
         self.instance = api.check_name(self.jobs.instance_id(instance), "instance id")
         self.key = InstanceKey.load_or_create(config.identity_key or self.data / "identity.pem")
+        self.verifier = None
+        if config.roles is not None:
+            self.verifier = (RequestVerifier(config.client_ca) if config.client_ca
+                             else RequestVerifier.from_zenoh_config(config.zenoh_config))
+            if self.verifier is None:
+                raise MemscalError("service configuration: roles need client certificates: "
+                                   "a zenoh_config with TLS (root_ca_certificate) or client_ca")
         self._log = log or (lambda msg: print(f"memscal serve: {msg}", file=sys.stderr,
                                               flush=True))
         self._cond = threading.Condition()
@@ -547,12 +578,15 @@ class Service:
             parts = api.parse_key(key, self.instance)
             params = dict(query.parameters) if query.parameters else {}
             payload = query.payload.to_bytes() if query.payload is not None else b""
-            body = self._dispatch(parts, params, payload)
+            att = _attachment(query)
+            who = self._requester(att, key, payload)
+            _authorize(who, parts)
+            body = self._dispatch(parts, params, payload, who)
             reply_key = api.key(self.instance, *parts)
             data = (body.encode() if isinstance(body, str) else body
                     if isinstance(body, bytes) else api.encode(body))
             query.reply(reply_key, data, attachment=self.key.attachment(
-                self.instance, _nonce(query), reply_key, data))
+                self.instance, _nonce(att), reply_key, data))
         except RequestError as exc:
             self._reply_err(query, str(exc), exc.code, exc.detail)
         except MemscalError as exc:
@@ -573,6 +607,14 @@ class Service:
             self._reply_err(query, f"internal error: {type(exc).__name__}: {exc}", "internal",
                             None)
 
+    def _requester(self, att: dict, key: str, payload: bytes) -> _Requester:
+        """Without roles every session may do everything (one user's host); with roles, the
+        verified certificate's common name and its role (None: none)."""
+        if self.verifier is None:
+            return _Requester("", "operator")
+        name = self.verifier.common_name(att, _nonce(att), key, payload, time.time())
+        return _Requester(name or "", self.cfg.roles.get(name) if name else None)
+
     def _reply_err(self, query, message: str, code: str, detail) -> None:
         try:
             query.reply_err(api.encode({"error": self._scrub(message), "code": code,
@@ -580,7 +622,7 @@ class Service:
         except Exception as exc:
             self._log(f"error reply not sent ({exc})")
 
-    def _dispatch(self, parts: list[str], params: dict, payload: bytes):
+    def _dispatch(self, parts: list[str], params: dict, payload: bytes, who: _Requester):
         match parts:
             case ["info"]:
                 return self._info()
@@ -599,9 +641,9 @@ class Service:
             case ["upload", sha, "finish"]:
                 return self._finish_upload(sha)
             case ["submit"]:
-                return self._submit(api.decode(payload, "submit"))
+                return self._submit(api.decode(payload, "submit"), who)
             case ["job", job_id, what]:
-                return self._job_request(job_id, what)
+                return self._job_request(job_id, what, who)
             case ["jobs"]:
                 state = params.get("state")
                 if state is not None and state not in STATES:
@@ -666,7 +708,7 @@ class Service:
                 "findings": row["details"].get("findings", []),
                 "unit_serial": row["details"].get("unit_serial")}
 
-    def _submit(self, req: dict) -> dict:
+    def _submit(self, req: dict, who: _Requester) -> dict:
         sha = req.get("log_sha256")
         row = self.jobs.file(sha) if isinstance(sha, str) else None
         if row is None or row["kind"] != "log":
@@ -696,7 +738,7 @@ class Service:
         if kind not in ("calibrate", "compare"):
             raise RequestError(f"submit: kind {kind!r} is not 'calibrate' or 'compare'",
                                "bad_payload")
-        job = self.jobs.create_job(kind, unit, sha, options, self.cfg.max_queue)
+        job = self.jobs.create_job(kind, unit, sha, options, self.cfg.max_queue, who.name)
         if job is None:
             raise RequestError(f"queue full: {self.cfg.max_queue} jobs queued or running; "
                                "try again later", "queue_full")
@@ -718,13 +760,17 @@ class Service:
                 out["quality"] = {"verdict": q.get("verdict"), "reasons": q.get("reasons")}
         return out
 
-    def _job_request(self, job_id: str, what: str):
+    def _job_request(self, job_id: str, what: str, who: _Requester):
         job = self.jobs.job(job_id)
         if job is None:
             raise RequestError(f"unknown job {job_id!r}", "unknown_job")
         if what == "status":
             return self._status(job)
         if what == "cancel":
+            if who.role != "operator" and job["owner"] != who.name:
+                raise RequestError(f"job {job_id} was submitted by {job['owner']!r}: only it "
+                                   f"or an operator may cancel it, not {who.name!r}",
+                                   "forbidden")
             return self._cancel(job)
         if what not in ("result", "compare"):
             raise RequestError(f"unknown request job/{job_id}/{what}: status, result, "
