@@ -381,3 +381,23 @@ def test_an_older_job_store_is_migrated(tmp_path):
     store = JobStore(tmp_path / "memscal.sqlite")
     row = store.unit_results("U1", 1, latest_only=True)[0]
     assert row["job_id"] == "j1" and row["verdict"] is None and row["promoted"] == 0
+
+
+def test_quotas_per_owner(tmp_path):
+    from memscal.service.api import RequestError
+    from memscal.service.jobstore import QuotaError
+
+    store = JobStore(tmp_path / "db.sqlite")
+    for _ in range(2):
+        assert store.create_job("calibrate", "U1", "a" * 64, {}, 10, "ana", 2)
+    with pytest.raises(QuotaError, match="share of the queue is 2"):
+        store.create_job("calibrate", "U1", "a" * 64, {}, 10, "ana", 2)
+    assert store.create_job("calibrate", "U1", "a" * 64, {}, 10, "bob", 2)   # others still
+    files = LogStore(tmp_path, max_chunk_bytes=4096, max_upload_bytes=1 << 20)
+    a, b, c = (sha256_hex(bytes([i])) for i in range(3))
+    files.begin(a, 600, "log", "a.mcap", "ana", 1000)
+    with pytest.raises(RequestError) as info:
+        files.begin(b, 600, "log", "b.mcap", "ana", 1000)
+    assert info.value.code == "quota"
+    files.begin(c, 600, "log", "c.mcap", "bob", 1000)
+    assert files.begin(a, 600, "log", "a.mcap", "ana", 1000)["offset"] == 0   # resumes

@@ -45,12 +45,19 @@ class ServiceConfig:
     # session may do everything (the embedded default, one user's host)
     roles: dict[str, str] | None = None
     client_ca: str | None = None           # CA of client certificates; None: zenoh_config's
+    # with roles: jobs one requester may have queued or running (None: max_queue // 4), and
+    # bytes of its unfinished uploads (None: 2 max_upload_bytes)
+    max_queue_per_owner: int | None = None
+    max_uploading_bytes_per_owner: int | None = None
 
     def check(self) -> ServiceConfig:
         ints = {"workers": 1, "max_queue": 1, "max_chunk_bytes": 1024, "max_upload_bytes": 1024,
-                "max_attempts": 1, "worker_recycle_mb": 0}
+                "max_attempts": 1, "worker_recycle_mb": 0, "max_queue_per_owner": 1,
+                "max_uploading_bytes_per_owner": 1024}
         for name, low in ints.items():
             v = getattr(self, name)
+            if v is None and name.endswith("_per_owner"):
+                continue
             if not isinstance(v, int) or isinstance(v, bool) or v < low:
                 raise MemscalError(f"service configuration: {name} must be an integer >= "
                                    f"{low}, got {v!r}")
@@ -73,6 +80,14 @@ class ServiceConfig:
                 raise MemscalError(f"service configuration: {name} must be a list of Zenoh "
                                    f"endpoints like {DEFAULT_ENDPOINT!r}, got {v!r}")
         return self
+
+    def owner_quotas(self) -> tuple[int | None, int | None]:
+        """(jobs, unfinished upload bytes) one requester may have; (None, None) without
+        roles (no requester is known)."""
+        if self.roles is None:
+            return None, None
+        jobs = self.max_queue_per_owner or max(1, self.max_queue // 4)
+        return jobs, self.max_uploading_bytes_per_owner or 2 * self.max_upload_bytes
 
     def endpoints(self) -> tuple[list[str] | None, list[str] | None]:
         """(listen, connect) to set on the Zenoh configuration; None keeps the file's."""

@@ -10,7 +10,7 @@ Job states: ``queued`` -> ``running`` -> ``done`` | ``failed`` | ``cancelled``. 
 ``max_attempts`` runs). A result row and the job's ``done`` state are written in one
 transaction. Times are UNIX seconds (UTC).
 
-Public names: JobStore, STATES, ACTIVE.
+Public names: JobStore, QuotaError, STATES, ACTIVE.
 """
 
 from __future__ import annotations
@@ -56,6 +56,10 @@ _LATEST_OK = "(r.verdict IS NULL OR r.verdict != 'fail' OR r.promoted = 1)"
 
 _JOB_COLS = ("id", "kind", "unit", "log_sha256", "options", "state", "phase", "fraction",
              "partial", "error", "attempts", "created_s", "started_s", "finished_s", "owner")
+
+
+class QuotaError(Exception):
+    """A submitter's share of the queue is used up (the message says how)."""
 
 
 class JobStore:
@@ -129,14 +133,22 @@ class JobStore:
 
     # ------------------------------------------------------------------ jobs
     def create_job(self, kind: str, unit: str, log_sha: str, options: dict,
-                   max_active: int, owner: str = "") -> dict | None:
-        """Persist a queued job; None if ``max_active`` jobs are already queued or running."""
+                   max_active: int, owner: str = "",
+                   max_per_owner: int | None = None) -> dict | None:
+        """Persist a queued job; None if ``max_active`` jobs are already queued or running;
+        QuotaError if ``owner`` has ``max_per_owner`` of them."""
         job_id = uuid.uuid4().hex[:16]
         with self._transaction() as db:
             (n,) = db.execute("SELECT COUNT(*) FROM jobs WHERE state IN (?,?)",
                               ACTIVE).fetchone()
             if n >= max_active:
                 return None
+            if max_per_owner is not None:
+                (mine,) = db.execute("SELECT COUNT(*) FROM jobs WHERE state IN (?,?) AND "
+                                     "owner=?", (*ACTIVE, owner)).fetchone()
+                if mine >= max_per_owner:
+                    raise QuotaError(f"{mine} jobs of {owner!r} are queued or running: its "
+                                     f"share of the queue is {max_per_owner}")
             db.execute("INSERT INTO jobs (id, kind, unit, log_sha256, options, state, "
                        "created_s, owner) VALUES (?,?,?,?,?,'queued',?,?)",
                        (job_id, kind, unit, log_sha, json.dumps(options), time.time(), owner))

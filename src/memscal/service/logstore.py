@@ -114,8 +114,11 @@ class LogStore:
         return self.uploads / f"{sha}.meta.json"
 
     # ------------------------------------------------------------------ protocol
-    def begin(self, sha: str, size: int, kind: str, name: str) -> dict:
-        """Start or resume an upload; returns ``{"offset", "complete", "size"}``."""
+    def begin(self, sha: str, size: int, kind: str, name: str, owner: str = "",
+              owner_quota: int | None = None) -> dict:
+        """Start or resume an upload; returns ``{"offset", "complete", "size"}``. With
+        ``owner_quota``, the announced sizes of the owner's unfinished uploads (this one
+        included) must stay within it."""
         _check_sha(sha)
         if not isinstance(kind, str) or kind not in SUFFIXES:
             raise RequestError(f"upload kind {kind!r} unknown: one of {', '.join(SUFFIXES)}",
@@ -137,8 +140,14 @@ class LogStore:
             if done is not None:
                 return {"offset": done.stat().st_size, "size": done.stat().st_size,
                         "complete": True}
-            meta = {"size": size, "kind": kind, "suffix": suffix, "name": name}
+            meta = {"size": size, "kind": kind, "suffix": suffix, "name": name, "owner": owner}
             old = self._read_meta(sha, discard_torn=True)
+            if old is None and owner_quota is not None:
+                held = self._unfinished_bytes(owner)
+                if held + size > owner_quota:
+                    raise RequestError(f"upload of {size} bytes: {owner!r} has {held} bytes "
+                                       f"of unfinished uploads, its quota is {owner_quota}; "
+                                       "finish or let them expire first", "quota")
             if old is not None:
                 if old["size"] != size:
                     raise RequestError(f"upload {sha[:12]}: size {size} differs from the "
@@ -234,6 +243,18 @@ class LogStore:
             _fsync_dir(self.files)
             mp.unlink(missing_ok=True)
             return final, details
+
+    def _unfinished_bytes(self, owner: str) -> int:
+        """Announced sizes of the owner's unfinished uploads."""
+        total = 0
+        for mp in self.uploads.glob("*.meta.json"):
+            try:
+                meta = json.loads(mp.read_text(encoding="utf-8"))
+                if meta.get("owner", "") == owner:
+                    total += int(meta["size"])
+            except (OSError, ValueError, KeyError, TypeError, AttributeError):
+                continue
+        return total
 
     def _read_meta(self, sha: str, discard_torn: bool = False) -> dict | None:
         """The upload's announced size and kind; None if it was not begun. An unreadable

@@ -44,7 +44,7 @@ from memscal.service import api
 from memscal.service.api import RequestError
 from memscal.service.config import ROLES, ServiceConfig, serving_guard, zenoh_config
 from memscal.service.identity import InstanceKey, RequestVerifier, TrustList
-from memscal.service.jobstore import STATES, JobStore
+from memscal.service.jobstore import STATES, JobStore, QuotaError
 from memscal.service.logstore import LogStore, storage_error
 from memscal.service.worker import SMOOTHER_OPTIONS
 
@@ -630,7 +630,7 @@ class Service:
                 req = api.decode(payload, "upload/begin")
                 return {"sha256": req.get("sha256"), **self.files.begin(
                     req.get("sha256"), req.get("size"), req.get("kind", "log"),
-                    req.get("name", ""))}
+                    req.get("name", ""), who.name, self.cfg.owner_quotas()[1])}
             case ["upload", sha, "chunk"]:
                 offset = _int_param(params, "offset")
                 chunk_sha = params.get("sha256")
@@ -738,7 +738,12 @@ class Service:
         if kind not in ("calibrate", "compare"):
             raise RequestError(f"submit: kind {kind!r} is not 'calibrate' or 'compare'",
                                "bad_payload")
-        job = self.jobs.create_job(kind, unit, sha, options, self.cfg.max_queue, who.name)
+        try:
+            job = self.jobs.create_job(kind, unit, sha, options, self.cfg.max_queue, who.name,
+                                       self.cfg.owner_quotas()[0])
+        except QuotaError as exc:
+            raise RequestError(f"submit: {exc}; try again when some have ended",
+                               "quota") from None
         if job is None:
             raise RequestError(f"queue full: {self.cfg.max_queue} jobs queued or running; "
                                "try again later", "queue_full")
