@@ -216,6 +216,7 @@ def test_malformed_requests_get_error_replies_while_a_job_runs(client, service, 
     junk.write_bytes(b"not an mcap file at all" * 100)
     err = _error(lambda: client.upload(junk, instance=inst))
     assert err.code == "invalid_log" and err.detail[0]["severity"] == "fatal"
+    assert str(service.data_dir) not in str(err) + json.dumps(err.detail)   # no server paths
     sim = copy_with_nan(short_drive())
     bad = write_drive(tmp_path / "nan.mcap", sim)
     err = _error(lambda: client.upload(bad, instance=inst, chunk_bytes=CHUNK))

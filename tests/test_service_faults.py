@@ -349,7 +349,7 @@ def test_a_failed_fit_never_becomes_the_latest_unless_promoted(tmp_path):
         job = store.create_job("calibrate", "U1", "a" * 64, {}, 10)
         store.mark_running(job["id"])
         doc = json.dumps({"report": {"quality": {"verdict": verdict}}})
-        assert store.finish_job(job["id"], "U1", doc, None, verdict)
+        assert store.finish_job(job["id"], "U1", doc, None, {"verdict": verdict})
         time.sleep(0.01)
         return job["id"]
 

@@ -81,7 +81,10 @@ def parse_key(key_expr: str, instance: str) -> list[str]:
 
 def encode(obj: Any) -> bytes:
     """A JSON reply or request payload (numpy values converted, NaN -> null)."""
-    return json.dumps(to_json_types(obj), separators=(",", ":")).encode()
+    try:        # plain JSON types (every reply built from the store): no conversion pass
+        return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+    except (TypeError, ValueError):
+        return json.dumps(to_json_types(obj), separators=(",", ":")).encode()
 
 
 def decode(payload: bytes | None, what: str) -> dict:

@@ -35,6 +35,7 @@ ClientIdentity, RequestVerifier, request_message, MAX_REQUEST_SKEW_S.
 from __future__ import annotations
 
 import base64
+import functools
 import hashlib
 import json
 import os
@@ -187,7 +188,10 @@ class TrustList:
         return instance
 
 
+@functools.lru_cache(maxsize=256)
 def _public_key(public_b64: str):
+    """The key object of a base64 public key (cached: its construction cost more than a
+    verification)."""
     from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 
     try:

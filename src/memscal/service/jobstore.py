@@ -49,7 +49,8 @@ CREATE INDEX IF NOT EXISTS results_unit ON results (unit, finished_s);
 #: Columns added after the first schema: (table, column, declaration); added on open.
 _ADDED_COLUMNS = (("results", "verdict", "TEXT"),
                   ("results", "promoted", "INTEGER NOT NULL DEFAULT 0"),
-                  ("jobs", "owner", "TEXT NOT NULL DEFAULT ''"))
+                  ("jobs", "owner", "TEXT NOT NULL DEFAULT ''"),
+                  ("results", "quality", "TEXT"))
 
 #: Results that may be a unit's latest (see the module docstring).
 _LATEST_OK = "(r.verdict IS NULL OR r.verdict != 'fail' OR r.promoted = 1)"
@@ -186,7 +187,7 @@ class JobStore:
                      "state='running'", (phase, fraction, json.dumps(partial), job_id))
 
     def finish_job(self, job_id: str, unit: str, coefficients: str,
-                   compare: str | None, verdict: str | None = None) -> bool:
+                   compare: str | None, quality: dict | None = None) -> bool:
         """State done and the result row in one transaction, only if the job is still
         running (a cancel that came first wins); returns whether it was stored."""
         now = time.time()
@@ -195,9 +196,12 @@ class JobStore:
                              "finished_s=? WHERE id=? AND state='running'", (now, job_id))
             if cur.rowcount == 0:
                 return False
+            verdict = (quality or {}).get("verdict")
             db.execute("INSERT OR REPLACE INTO results (job_id, unit, finished_s, "
-                       "coefficients, compare, verdict) VALUES (?,?,?,?,?,?)",
-                       (job_id, unit, now, coefficients, compare, verdict))
+                       "coefficients, compare, verdict, quality) VALUES (?,?,?,?,?,?,?)",
+                       (job_id, unit, now, coefficients, compare,
+                        verdict if isinstance(verdict, str) else None,
+                        json.dumps(quality) if quality else None))
         return True
 
     def end_job(self, job_id: str, state: str, error: str | None = None) -> bool:

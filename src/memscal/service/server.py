@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import ctypes
 import json
-import math
 import os
 import signal
 import sqlite3
@@ -35,18 +34,15 @@ import traceback
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
 
 from memscal import __version__
 from memscal.errors import MemscalError
-from memscal.graph.config import ADAPT_CHOICES
-from memscal.service import api
+from memscal.service import api, queries
 from memscal.service.api import RequestError
-from memscal.service.config import ROLES, ServiceConfig, serving_guard, zenoh_config
+from memscal.service.config import ServiceConfig, serving_guard, zenoh_config
 from memscal.service.identity import InstanceKey, RequestVerifier, TrustList
 from memscal.service.jobstore import STATES, JobStore, QuotaError
 from memscal.service.logstore import LogStore, storage_error
-from memscal.service.worker import SMOOTHER_OPTIONS
 
 _PR_SET_PDEATHSIG = 1
 _BAD_SEVERITIES = ("fatal", "error")
@@ -71,121 +67,16 @@ def _worker_preexec() -> None:
 #: selector and framing.
 RX_MARGIN_BYTES = 64 << 10
 
-#: Largest ``limit`` of a listing (jobs, history).
-MAX_LIST_LIMIT = 10000
 
-
-def _int_param(params: dict, name: str, default: int | None = None, low: int = 0,
-               high: int = 1 << 62) -> int:
-    raw = params.get(name)
-    if raw is None:
-        if default is None:
-            raise RequestError(f"selector parameter {name!r} is missing", "bad_selector")
-        return default
+def _quality(coefficients: str) -> dict | None:
+    """``{"verdict", "reasons"}`` of a coefficients document's report.quality (None where
+    it has none): stored beside the result, so that a status need not parse the document."""
     try:
-        value = int(raw)
-    except ValueError:
-        raise RequestError(f"selector parameter {name}={raw!r} is not an integer",
-                           "bad_selector") from None
-    if not low <= value <= high:
-        raise RequestError(f"selector parameter {name}={value} must be within {low}.."
-                           f"{high}", "bad_selector")
-    return value
-
-
-def _check_options(options: Any) -> dict:
-    """Job options (docs/api.md, submit): types and ranges, coefficients documents parsed."""
-    from memscal.coefficients import CoefficientSet
-
-    if not isinstance(options, dict):
-        raise RequestError("submit: 'options' must be a JSON object", "bad_payload")
-    known = {*SMOOTHER_OPTIONS, "factory", "truth"}
-    unknown = sorted(set(options) - known)
-    if unknown:
-        raise RequestError(f"submit: unknown option(s) {', '.join(unknown)}; known: "
-                           f"{', '.join(sorted(known))}", "bad_payload")
-    for name, typ in SMOOTHER_OPTIONS.items():
-        if name not in options:
-            continue
-        v = options[name]
-        ok = (isinstance(v, bool) if typ is bool else isinstance(v, str) if typ is str
-              else isinstance(v, int | float) and not isinstance(v, bool))
-        if ok and typ in (int, float):
-            ok = math.isfinite(v) and (typ is float or int(v) == v)
-        if not ok:
-            raise RequestError(f"submit: option {name} must be a finite {typ.__name__}, got "
-                               f"{v!r}", "bad_payload")
-    dt = options.get("keyframe_dt_s", 1.0)
-    if not 0.05 <= dt <= 60.0:
-        raise RequestError(f"submit: option keyframe_dt_s={dt} s is outside 0.05..60 s",
-                           "bad_payload")
-    if not 1 <= options.get("chunk_keyframes", 1) <= 100000:
-        raise RequestError("submit: option chunk_keyframes must be within 1..100000",
-                           "bad_payload")
-    if options.get("final_solver", "isam2") not in ("isam2", "lm"):
-        raise RequestError("submit: option final_solver must be 'isam2' or 'lm'",
-                           "bad_payload")
-    if options.get("adapt_reference_errors", "auto") not in ADAPT_CHOICES:
-        raise RequestError("submit: option adapt_reference_errors must be one of "
-                           f"{', '.join(ADAPT_CHOICES)}", "bad_payload")
-    if "estimate_groups" in options:
-        from memscal.graph.groups import parse_groups
-
-        try:
-            parse_groups(options["estimate_groups"])
-        except MemscalError as exc:
-            raise RequestError(f"submit: option estimate_groups: {exc}", "bad_payload") \
-                from None
-    for name in ("factory", "truth"):
-        if options.get(name) is not None:
-            try:
-                CoefficientSet.from_json(options[name], f"option {name!r}")
-            except MemscalError as exc:
-                raise RequestError(f"submit: {exc}", "bad_payload") from None
-    return options
-
-
-def _verdict(coefficients: str) -> str | None:
-    """report.quality.verdict of a coefficients document (None where it has none)."""
-    try:
-        v = json.loads(coefficients)["report"]["quality"]["verdict"]
-    except (ValueError, KeyError, TypeError):
+        q = json.loads(coefficients)["report"]["quality"]
+        return {"verdict": q.get("verdict"), "reasons": q.get("reasons")}
+    except (ValueError, KeyError, TypeError, AttributeError):
         return None
-    return v if isinstance(v, str) else None
 
-
-def _attachment(query) -> dict:
-    """A query's attachment (``{"nonce"[, "t", "cert", "csig"]}``), {} if none or not JSON."""
-    try:
-        att = json.loads(query.attachment.to_bytes()) if query.attachment is not None else {}
-    except (ValueError, TypeError):
-        return {}
-    return att if isinstance(att, dict) else {}
-
-
-def _nonce(att: dict) -> str:
-    nonce = att.get("nonce", "")
-    return nonce if isinstance(nonce, str) and len(nonce) <= 128 else ""
-
-
-class _Requester:
-    """Who asks (a certificate's common name, "" when unknown) and the role it has."""
-
-    def __init__(self, name: str, role: str | None):
-        self.name, self.role = name, role
-
-
-#: The role a request needs (anything else is a read).
-_NEEDS = {"upload": "submitter", "submit": "submitter", "cancel": "submitter"}
-
-
-def _authorize(who: _Requester, parts: list[str]) -> None:
-    need = _NEEDS.get(parts[0] if parts[0] != "job" else parts[-1], "reader")
-    if who.role is None or ROLES.index(who.role) < ROLES.index(need):
-        name = f"certificate {who.name!r}" if who.name else "an unsigned or unverified query"
-        raise RequestError(f"{'/'.join(parts)}: {name} "
-                           f"{'has no role' if who.role is None else 'is a ' + who.role}"
-                           f" here; this needs the {need} role", "forbidden")
 
 
 def _lock_data_dir(data: Path):
@@ -527,7 +418,7 @@ class Service:
             except OSError as exc:
                 return self._fail(job_id, f"result files unreadable ({exc.strerror})")
             if not self.jobs.finish_job(job_id, run.job["unit"], coeffs, cmp,
-                                        _verdict(coeffs)):
+                                        _quality(coeffs)):
                 return None, None        # cancelled while its result came in
             return "done", None
         if run.error is None:
@@ -570,7 +461,14 @@ class Service:
 
     # ------------------------------------------------------------------ queries
     def _on_query(self, query) -> None:
-        self._pool.submit(self._answer, query)
+        # reads from the store take well under a millisecond: answered on Zenoh's own
+        # thread (a hand-over to the pool cost more than the answer); uploads, submits and
+        # cancels, which may take seconds (a finish validates the whole log), go to the pool
+        key = str(query.key_expr)
+        if key.rsplit("/", 1)[-1] in queries.INLINE_REQUESTS and "/upload/" not in key:
+            self._answer(query)
+        else:
+            self._pool.submit(self._answer, query)
 
     def _answer(self, query) -> None:
         key = str(query.key_expr)
@@ -578,15 +476,15 @@ class Service:
             parts = api.parse_key(key, self.instance)
             params = dict(query.parameters) if query.parameters else {}
             payload = query.payload.to_bytes() if query.payload is not None else b""
-            att = _attachment(query)
+            att = queries.query_attachment(query)
             who = self._requester(att, key, payload)
-            _authorize(who, parts)
+            queries.authorize(who, parts)
             body = self._dispatch(parts, params, payload, who)
             reply_key = api.key(self.instance, *parts)
             data = (body.encode() if isinstance(body, str) else body
                     if isinstance(body, bytes) else api.encode(body))
             query.reply(reply_key, data, attachment=self.key.attachment(
-                self.instance, _nonce(att), reply_key, data))
+                self.instance, queries.nonce_of(att), reply_key, data))
         except RequestError as exc:
             self._reply_err(query, str(exc), exc.code, exc.detail)
         except MemscalError as exc:
@@ -607,22 +505,24 @@ class Service:
             self._reply_err(query, f"internal error: {type(exc).__name__}: {exc}", "internal",
                             None)
 
-    def _requester(self, att: dict, key: str, payload: bytes) -> _Requester:
+    def _requester(self, att: dict, key: str, payload: bytes) -> queries.Requester:
         """Without roles every session may do everything (one user's host); with roles, the
         verified certificate's common name and its role (None: none)."""
         if self.verifier is None:
-            return _Requester("", "operator")
-        name = self.verifier.common_name(att, _nonce(att), key, payload, time.time())
-        return _Requester(name or "", self.cfg.roles.get(name) if name else None)
+            return queries.Requester("", "operator")
+        name = self.verifier.common_name(att, queries.nonce_of(att), key, payload, time.time())
+        return queries.Requester(name or "", self.cfg.roles.get(name) if name else None)
 
     def _reply_err(self, query, message: str, code: str, detail) -> None:
+        if detail is not None:           # findings may quote the stored file's path
+            detail = json.loads(self._scrub(json.dumps(detail)))
         try:
             query.reply_err(api.encode({"error": self._scrub(message), "code": code,
                                         "detail": detail, "instance": self.instance}))
         except Exception as exc:
             self._log(f"error reply not sent ({exc})")
 
-    def _dispatch(self, parts: list[str], params: dict, payload: bytes, who: _Requester):
+    def _dispatch(self, parts: list[str], params: dict, payload: bytes, who: queries.Requester):
         match parts:
             case ["info"]:
                 return self._info()
@@ -632,7 +532,7 @@ class Service:
                     req.get("sha256"), req.get("size"), req.get("kind", "log"),
                     req.get("name", ""), who.name, self.cfg.owner_quotas()[1])}
             case ["upload", sha, "chunk"]:
-                offset = _int_param(params, "offset")
+                offset = queries.int_param(params, "offset")
                 chunk_sha = params.get("sha256")
                 if not chunk_sha:
                     raise RequestError("selector parameter 'sha256' (of the chunk) is "
@@ -651,8 +551,8 @@ class Service:
                                        f"{', '.join(STATES)}", "bad_selector")
                 unit = params.get("unit")
                 jobs = self.jobs.list_jobs(state, unit and api.check_name(unit, "unit"),
-                                           _int_param(params, "limit", 100, low=1,
-                                                      high=MAX_LIST_LIMIT))
+                                           queries.int_param(params, "limit", 100, low=1,
+                                                             high=queries.MAX_LIST_LIMIT))
                 return {"instance": self.instance,
                         "jobs": [{k: v for k, v in j.items() if k not in ("partial", "options")}
                                  for j in jobs]}
@@ -708,7 +608,7 @@ class Service:
                 "findings": row["details"].get("findings", []),
                 "unit_serial": row["details"].get("unit_serial")}
 
-    def _submit(self, req: dict, who: _Requester) -> dict:
+    def _submit(self, req: dict, who: queries.Requester) -> dict:
         sha = req.get("log_sha256")
         row = self.jobs.file(sha) if isinstance(sha, str) else None
         if row is None or row["kind"] != "log":
@@ -723,7 +623,7 @@ class Service:
         if logged and logged != unit and not mismatch_ok:
             raise RequestError(f"submit: the log is of unit {logged!r}, not {unit!r} "
                                "(set allow_unit_mismatch to submit it anyway)", "unit_mismatch")
-        options = _check_options(req.get("options") or {})
+        options = queries.check_options(req.get("options") or {})
         kind = req.get("kind", "calibrate")
         if not isinstance(kind, str):
             raise RequestError(f"submit: kind must be a string, got {kind!r}", "bad_payload")
@@ -757,15 +657,13 @@ class Service:
         out = dict(job, instance=self.instance)
         if job["state"] == "done":
             res = self.jobs.result(job["id"])
-            try:
-                q = json.loads(res["coefficients"]).get("report", {}).get("quality")
-            except (TypeError, ValueError, AttributeError):
-                q = None
+            q = (json.loads(res["quality"]) if res and res.get("quality")
+                 else _quality(res["coefficients"]) if res else None)
             if q:
-                out["quality"] = {"verdict": q.get("verdict"), "reasons": q.get("reasons")}
+                out["quality"] = q
         return out
 
-    def _job_request(self, job_id: str, what: str, who: _Requester):
+    def _job_request(self, job_id: str, what: str, who: queries.Requester):
         job = self.jobs.job(job_id)
         if job is None:
             raise RequestError(f"unknown job {job_id!r}", "unknown_job")
@@ -810,9 +708,9 @@ class Service:
                                "fraction": None, "error": None, "partial": None})
         return self._status(self.jobs.job(job_id))
 
-    def _unit_request(self, serial: str, what: str, params: dict) -> dict:
-        limit = 1 if what == "latest" else _int_param(params, "limit", 100, low=1,
-                                                      high=MAX_LIST_LIMIT)
+    def _unit_request(self, serial: str, what: str, params: dict) -> bytes:
+        limit = (1 if what == "latest" else
+                 queries.int_param(params, "limit", 100, low=1, high=queries.MAX_LIST_LIMIT))
         rows = self.jobs.unit_results(serial, limit, latest_only=what == "latest")
         if not rows:
             failed = len(self.jobs.unit_results(serial)) if what == "latest" else 0
@@ -821,9 +719,14 @@ class Service:
                                                      "fits (verdict fail); an operator may "
                                                      "promote one (memscal promote)"
                                                      if failed else ""), "unknown_unit")
-        entries = [{"job": r["job_id"], "finished_s": r["finished_s"], "kind": r["kind"],
-                    "log_sha256": r["log_sha256"], "instance": self.instance,
-                    "verdict": r["verdict"], "promoted": bool(r["promoted"]),
-                    "coefficients": json.loads(r["coefficients"])} for r in rows]
-        return entries[0] if what == "latest" else {"unit": serial, "results": entries}
+        # the stored documents are spliced in as they are: no parse and re-encode of
+        # 30 kB per entry (that was 80 % of a fetch's time)
+        entries = [api.encode({"job": r["job_id"], "finished_s": r["finished_s"],
+                               "kind": r["kind"], "log_sha256": r["log_sha256"],
+                               "instance": self.instance, "verdict": r["verdict"],
+                               "promoted": bool(r["promoted"])})[:-1]
+                   + b',"coefficients":' + r["coefficients"].encode() + b"}" for r in rows]
+        if what == "latest":
+            return entries[0]
+        return b'{"unit":' + api.encode(serial) + b',"results":[' + b",".join(entries) + b"]}"
 
