@@ -274,6 +274,15 @@ class JobStore:
                            (unit, -1 if limit is None else limit))
         return [dict(r) for r in rows]
 
+    def set_quality(self, job_id: str, quality: dict) -> None:
+        """Store the verdict summary of a result written before it was kept (best effort:
+        a store that refuses writes just means it is parsed again next time)."""
+        try:
+            self._tx("UPDATE results SET quality=?, verdict=COALESCE(verdict, ?) WHERE "
+                     "job_id=?", (json.dumps(quality), quality.get("verdict"), job_id))
+        except sqlite3.Error:
+            pass
+
     def promote(self, job_id: str) -> dict:
         """An operator's choice: a result (even a failed fit) may be its unit's latest, and
         is the newest from now on. Returns the result row; KeyError if there is none."""

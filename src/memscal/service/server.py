@@ -657,8 +657,12 @@ class Service:
         out = dict(job, instance=self.instance)
         if job["state"] == "done":
             res = self.jobs.result(job["id"])
-            q = (json.loads(res["quality"]) if res and res.get("quality")
-                 else _quality(res["coefficients"]) if res else None)
+            if res and res.get("quality"):
+                q = json.loads(res["quality"])
+            else:                        # a result stored before the column: once
+                q = _quality(res["coefficients"]) if res else None
+                if q:
+                    self.jobs.set_quality(job["id"], q)
             if q:
                 out["quality"] = q
         return out
