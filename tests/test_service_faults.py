@@ -110,7 +110,7 @@ def test_wrongly_typed_fields_are_bad_payload_or_bad_selector(client, service, s
 
 def test_an_oversize_chunk_never_reaches_the_service_memory(client, service):
     """A message over the chunk limit is dropped by the transport before it is assembled:
-    the service's peak memory grows by less than 20 MB for a 100 MiB chunk (the client
+    the service's peak memory grows by less than 20 MB for a 400 MiB chunk (the client
     gets no answer), and the service answers the next request."""
     from memscal.service import api
 
@@ -119,7 +119,7 @@ def test_an_oversize_chunk_never_reaches_the_service_memory(client, service):
             return next(int(line.split()[1]) for line in fh if line.startswith("VmHWM"))
 
     before = peak_kb()
-    chunk = {"payload": b"q" * (100 << 20)}
+    chunk = {"payload": b"q" * (400 << 20)}
     key = api.key(service.instance, "upload", "f" * 64, "chunk")
     with Client([service.endpoint], timeout_s=5.0) as c:
         err = _error(lambda: c._request(key, {"offset": 0,

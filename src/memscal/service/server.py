@@ -386,6 +386,10 @@ class Service:
         except sqlite3.Error as exc:     # the result could not be stored
             state, error = self._fail(job_id, f"the service could not record the job's end "
                                               f"({exc})")
+        except Exception as exc:         # a bug: the job fails, the monitor and slot go on
+            self._log(f"job {job_id}: internal error ending it:\n{traceback.format_exc()}")
+            state, error = self._fail(job_id, f"internal error ending the job: "
+                                              f"{type(exc).__name__}: {exc}")
         finally:
             with self._cond:
                 self._running.pop(job_id, None)
