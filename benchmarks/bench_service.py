@@ -15,7 +15,10 @@ processes, over Zenoh TCP loopback:
    status and fetch-latest-by-unit, all at once (closed loop: with N clients the median
    is about N / throughput); median, p99 and max round trip, requests per second overall;
 3. the same while ``--workers`` calibration jobs of that log are solving (GTSAM holds the
-   GIL in the workers, not in the service): the latencies must not collapse.
+   GIL in the workers, not in the service): the latencies must not collapse;
+4. paced, while the jobs still solve: each of the ``--clients`` sessions sends one query
+   every 1/``--rate`` s (an onboard computer polling), so the latency is the service's
+   answer time under that load, not the queue of a closed loop.
 
 Prints one JSON line per measurement and a summary. Peak RSS of the service process is
 read from /proc (VmHWM).
@@ -37,8 +40,13 @@ import numpy as np
 PROCESSES = 5
 
 
-def _load(endpoint: str, sessions: int, requests: int, job: str, unit: str) -> None:
-    """Child mode: ``sessions`` client sessions in threads; prints latencies (s) as JSON."""
+def _load(endpoint: str, sessions: int, requests: int, job: str, unit: str,
+          period_s: float = 0.0) -> None:
+    """Child mode: ``sessions`` client sessions in threads, each sending ``requests``
+    queries back to back (period_s 0) or one every period_s (from a random phase); prints
+    latencies (s) as JSON."""
+    import random
+
     from memscal.service.client import Client
 
     clients = [Client([endpoint], timeout_s=30) for _ in range(sessions)]
@@ -49,7 +57,11 @@ def _load(endpoint: str, sessions: int, requests: int, job: str, unit: str) -> N
     def run(c) -> None:
         go.wait()
         mine = []
+        due = time.perf_counter() + random.uniform(0.0, period_s)
         for k in range(requests):
+            if period_s:
+                time.sleep(max(0.0, due - time.perf_counter()))
+                due += period_s
             t0 = time.perf_counter()
             if k % 2:
                 c.latest(unit)
@@ -73,10 +85,11 @@ def _load(endpoint: str, sessions: int, requests: int, job: str, unit: str) -> N
         c.close()
 
 
-def _latency(endpoint: str, clients: int, requests: int, job: str, unit: str) -> dict:
+def _latency(endpoint: str, clients: int, requests: int, job: str, unit: str,
+             period_s: float = 0.0) -> dict:
     per = [clients // PROCESSES + (i < clients % PROCESSES) for i in range(PROCESSES)]
     procs = [subprocess.Popen([sys.executable, __file__, "--child", endpoint, str(n),
-                               str(requests), job, unit], stdin=subprocess.PIPE,
+                               str(requests), job, unit, str(period_s)], stdin=subprocess.PIPE,
                               stdout=subprocess.PIPE, text=True) for n in per if n]
     try:
         for p in procs:
@@ -132,7 +145,7 @@ def _rss_peak_mb(pid: int) -> float:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv and argv[0] == "--child":
-        _load(argv[1], int(argv[2]), int(argv[3]), argv[4], argv[5])
+        _load(argv[1], int(argv[2]), int(argv[3]), argv[4], argv[5], float(argv[6]))
         return 0
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -142,6 +155,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--clients", type=int, default=50)
     ap.add_argument("--requests", type=int, default=40, help="queries per client")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--rate", type=float, default=4.0,
+                    help="queries per second per client in the paced run (default 4)")
     args = ap.parse_args(argv)
 
     from memscal.progress import Progress
@@ -190,10 +205,16 @@ def main(argv: list[str] | None = None) -> int:
                     break
                 time.sleep(0.1)
             busy = _latency(svc.endpoint, args.clients, args.requests, job["id"], unit)
+            paced = _latency(svc.endpoint, args.clients, args.requests, job["id"], unit,
+                             1.0 / args.rate)
             st = [c.status(j["id"]) for j in solving]
-            busy["jobs_solving_throughout"] = ok and all(s["state"] == "running" for s in st)
+            busy["jobs_solving_throughout"] = paced["jobs_solving_throughout"] = \
+                ok and all(s["state"] == "running" for s in st)
+            paced["per_client_rate_hz"] = args.rate
             print(json.dumps({"latency_solving": busy}), flush=True)
+            print(json.dumps({"latency_solving_paced": paced}), flush=True)
             results["latency_solving"] = busy
+            results["latency_solving_paced"] = paced
             for j in solving:
                 c.wait(j["id"])
             results["service_rss_peak_mb"] = _rss_peak_mb(svc.proc.pid)
@@ -211,6 +232,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"same while {args.workers} jobs solve: median {busy['median_ms']:.1f} ms, p99 "
           f"{busy['p99_ms']:.1f} ms, {busy['requests_per_s']:.0f} req/s (jobs solving "
           f"throughout: {busy['jobs_solving_throughout']})")
+    paced = results["latency_solving_paced"]
+    print(f"paced, {paced['clients']} clients at {args.rate:g} Hz each while the jobs solve: "
+          f"median {paced['median_ms']:.1f} ms, p99 {paced['p99_ms']:.1f} ms, "
+          f"{paced['requests_per_s']:.0f} req/s (jobs solving throughout: "
+          f"{paced['jobs_solving_throughout']})")
     print(f"service peak RSS {results['service_rss_peak_mb']:.0f} MB")
     print(json.dumps(results))
     return 0

@@ -64,8 +64,10 @@ class QuotaError(Exception):
 
 
 class JobStore:
-    """The SQLite database ``<data>/memscal.sqlite`` (one connection, serialized by a lock;
-    queries are short)."""
+    """The SQLite database ``<data>/memscal.sqlite``: one connection for writes and one for
+    reads, each serialized by its own lock. In WAL mode a read does not wait for a write's
+    commit (an fsync: milliseconds to tens of them on a busy disk), so status and fetch
+    queries are not held up by the progress updates of running jobs."""
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
@@ -81,8 +83,13 @@ class JobStore:
                 have = {r[1] for r in self._db.execute(f"PRAGMA table_info({table})")}
                 if column not in have:
                     self._db.execute(f"ALTER TABLE {table} ADD COLUMN {column} {decl}")
+        self._rdb = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
+        self._rdb.row_factory = sqlite3.Row
+        self._rlock = threading.Lock()
 
     def close(self) -> None:
+        with self._rlock:
+            self._rdb.close()
         with self._lock:
             self._db.close()
 
@@ -105,8 +112,8 @@ class JobStore:
             return self._db.execute(sql, args)
 
     def _query(self, sql: str, args: tuple = ()) -> list[sqlite3.Row]:
-        with self._lock:
-            return self._db.execute(sql, args).fetchall()
+        with self._rlock:
+            return self._rdb.execute(sql, args).fetchall()
 
     # ------------------------------------------------------------------ instance
     def instance_id(self, wanted: str | None = None) -> str:
