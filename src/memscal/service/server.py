@@ -195,8 +195,8 @@ class Service:
                                            daemon=True)
         self._scheduler.start()
         where = ", ".join(listen) if listen else f"the endpoints of {self.cfg.zenoh_config}"
-        if self.cfg.trust_self and TrustList().add(self.instance, self.key.public_b64):
-            self._log(f"added {self.instance} to the trust list {TrustList().path}")
+        if self.cfg.trust_self:
+            self._trust_self()
         self._log(f"instance {self.instance} identity {self.key.public_b64} (clients elsewhere: "
                   f"memscal trust add {self.instance} {self.key.public_b64})")
         self._log(f"instance {self.instance} listening on {where}"
@@ -230,6 +230,17 @@ class Service:
             raise MemscalError(f"instance id {self.instance!r} is already served by another "
                                "memscal serve on this network (a copied data folder?): give "
                                "this one its own id with --instance")
+
+    def _trust_self(self) -> None:
+        """Add this instance to the trust list of the user running it (a service account
+        without a writable home gets a line saying so; its clients add it themselves)."""
+        try:
+            trust = TrustList()
+            if trust.add(self.instance, self.key.public_b64):
+                self._log(f"added {self.instance} to the trust list {trust.path}")
+        except (OSError, MemscalError) as exc:
+            self._log(f"could not add {self.instance} to the local trust list ({exc}); "
+                      "clients add it with memscal trust add")
 
     def _expire_uploads(self) -> None:
         for sha in self.files.expire(self.cfg.upload_expiry_s):
