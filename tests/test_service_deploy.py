@@ -184,6 +184,13 @@ def test_roles_and_ownership(certs, tmp_path):
         running = laptop.submit(log, "SIM-ROLES")
         queued = laptop.submit_stored(running["log_sha256"], "SIM-ROLES", instance="svc-roles")
         assert laptop.status(queued["id"])["owner"] == "laptop"
+        from memscal.service import api
+
+        mismatch = {"log_sha256": running["log_sha256"], "unit": "OTHER-UNIT",
+                    "allow_unit_mismatch": True}
+        with pytest.raises(ServiceError) as denied:    # another unit's latest: operators only
+            laptop._request(api.key("svc-roles", "submit"), payload=mismatch)
+        assert denied.value.code == "forbidden" and "operator" in str(denied.value)
         with pytest.raises(ServiceError) as denied:
             other.cancel(running["id"])
         assert denied.value.code == "forbidden" and "'laptop'" in str(denied.value)

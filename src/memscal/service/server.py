@@ -638,6 +638,9 @@ class Service:
         if logged and logged != unit and not mismatch_ok:
             raise RequestError(f"submit: the log is of unit {logged!r}, not {unit!r} "
                                "(set allow_unit_mismatch to submit it anyway)", "unit_mismatch")
+        if logged and logged != unit and who.role != "operator":
+            raise RequestError(f"submit: the log is of unit {logged!r}: only an operator may "
+                               f"store its result under {unit!r}", "forbidden")
         options = queries.check_options(req.get("options") or {})
         kind = req.get("kind", "calibrate")
         if not isinstance(kind, str):
