@@ -104,3 +104,19 @@ def test_axis_map_words():
     assert "sign-flipped" in describe_map(np.diag([1.0, 1.0, -1.0]))
     c, s = np.cos(0.2), np.sin(0.2)
     assert "11.5 deg" in describe_map(np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]]))
+
+
+def test_a_log_too_short_to_determine_the_coefficients_fails():
+    """30 s of driving leaves 19 of the 24 coefficients of a bench-calibrated unit at the
+    prior: the verdict is fail, naming it (in the service such a result never becomes the
+    unit's latest); 60 s determines enough to pass."""
+    from memscal.sim.drive import SimConfig, simulate
+
+    short = calibrate(simulate(SimConfig(profile="gkv10-bench", seed=1, driving_s=30.0,
+                                         stationary_s=30.0)).log)
+    q = short.report["quality"]
+    assert q["verdict"] == "fail"
+    assert q["likely_causes"][0].startswith("too little determined: the log determines ")
+    enough = calibrate(simulate(SimConfig(profile="gkv10-bench", seed=1, driving_s=60.0,
+                                          stationary_s=60.0)).log)
+    assert not any("too little" in r for r in enough.report["quality"]["reasons"])
