@@ -190,8 +190,7 @@ class TrustList:
 
 @functools.lru_cache(maxsize=256)
 def _public_key(public_b64: str):
-    """The key object of a base64 public key (cached: its construction cost more than a
-    verification)."""
+    """The key object of a base64 public key (cached: one per trusted instance)."""
     from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 
     try:
