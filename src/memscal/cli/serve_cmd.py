@@ -24,10 +24,9 @@ def register(sub) -> None:
                    help="Zenoh router or peer to connect to, e.g. tcp/router:7447 "
                         "(repeatable)")
     p.add_argument("--config", metavar="FILE",
-                   help="service configuration JSON (keys: data_dir, listen, connect, "
-                        "zenoh_config, workers, max_queue, max_chunk_bytes, "
-                        "max_upload_bytes, max_attempts, progress_interval_s, worker_recycle_mb; "
-                        "docs/api.md, deploy/)")
+                   help="service configuration JSON: memscal.service.config.ServiceConfig "
+                        "fields (limits, quotas, roles, identity key; the table in "
+                        "docs/api.md, examples in deploy/)")
     p.add_argument("--workers", type=int, metavar="N",
                    help="jobs solving at once (default 1; each uses about one core)")
     p.add_argument("--instance", metavar="ID",

@@ -35,6 +35,7 @@ ClientIdentity, RequestVerifier, request_message, MAX_REQUEST_SKEW_S.
 from __future__ import annotations
 
 import base64
+import collections
 import functools
 import hashlib
 import json
@@ -288,7 +289,9 @@ class RequestVerifier:
         except (OSError, ValueError) as exc:
             raise MemscalError(f"{ca_pem_path}: not a readable CA certificate ({exc})") \
                 from None
-        self._seen: dict[str, float] = {}
+        self._seen: set[str] = set()           # nonces of the last 2 MAX_REQUEST_SKEW_S
+        self._order: collections.deque[tuple[float, str]] = collections.deque()
+        self._issued: dict[str, object] = {}   # certificate PEM -> certificate, checked once
         self._lock = threading.Lock()          # queries are answered on several threads
 
     @classmethod
@@ -305,9 +308,15 @@ class RequestVerifier:
 
         try:
             t = float(att["t"])
-            cert = x509.load_pem_x509_certificate(str(att["cert"]).encode())
+            pem = str(att["cert"])
             sig = base64.b64decode(att["csig"], validate=True)
-            cert.verify_directly_issued_by(self.ca)
+            cert = self._issued.get(pem)
+            if cert is None:                     # parsed and checked against the CA once
+                cert = x509.load_pem_x509_certificate(pem.encode())
+                cert.verify_directly_issued_by(self.ca)
+                if len(self._issued) >= 1024:
+                    self._issued.clear()
+                self._issued[pem] = cert
             if not cert.not_valid_before_utc.timestamp() <= now \
                     <= cert.not_valid_after_utc.timestamp():
                 return None
@@ -318,10 +327,10 @@ class RequestVerifier:
         if abs(now - t) > MAX_REQUEST_SKEW_S or not nonce or not names:
             return None
         with self._lock:
-            for old in [n for n, seen in self._seen.items()
-                        if now - seen > 2 * MAX_REQUEST_SKEW_S]:
-                del self._seen[old]
+            while self._order and now - self._order[0][0] > 2 * MAX_REQUEST_SKEW_S:
+                self._seen.discard(self._order.popleft()[1])
             if nonce in self._seen:
                 return None                      # a replayed query
-            self._seen[nonce] = now
+            self._seen.add(nonce)
+            self._order.append((now, nonce))
         return str(names[0].value)

@@ -12,7 +12,7 @@ The announced size and kind are written atomically (a temporary file, fsync, ren
 upload whose state file is unreadable anyway (a disk that lied) is discarded, and the
 client is told to begin again. A chunk that does not fit on the disk is not kept (the
 part file is cut back to what was acknowledged) and answers ``storage_full``. Uploads left
-unfinished for ``expire_s`` are deleted (``expire``).
+unfinished for the service's ``upload_expiry_s`` are deleted (``expire``).
 
 Public names: LogStore, sha256_hex, SUFFIXES, storage_error.
 """

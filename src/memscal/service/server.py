@@ -139,6 +139,8 @@ class Service:
         self.cfg = config.check()
         self.data = Path(config.data_dir)
         self.data.mkdir(parents=True, exist_ok=True)
+        self._data_roots = sorted({str(self.data.resolve()), str(self.data)}, key=len,
+                                  reverse=True)        # the longer first: it may hold the other
         self._lock_file = _lock_data_dir(self.data)
         self.jobs = JobStore(self.data / "memscal.sqlite")
         self.files = LogStore(self.data, config.max_chunk_bytes, config.max_upload_bytes)
@@ -457,7 +459,7 @@ class Service:
 
     def _scrub(self, text: str) -> str:
         """A message without the service's own paths (the data folder is ``<data>``)."""
-        for root in {str(self.data.resolve()), str(self.data)}:
+        for root in self._data_roots:
             text = text.replace(root, "<data>")
         return text
 
@@ -479,8 +481,7 @@ class Service:
         # reads from the store take well under a millisecond: answered on Zenoh's own
         # thread (a hand-over to the pool cost more than the answer); uploads, submits and
         # cancels, which may take seconds (a finish validates the whole log), go to the pool
-        key = str(query.key_expr)
-        if key.rsplit("/", 1)[-1] in queries.INLINE_REQUESTS and "/upload/" not in key:
+        if str(query.key_expr).rsplit("/", 1)[-1] in queries.INLINE_REQUESTS:
             self._answer(query)
         else:
             self._pool.submit(self._answer, query)
@@ -635,12 +636,13 @@ class Service:
         if not isinstance(mismatch_ok, bool):
             raise RequestError(f"submit: allow_unit_mismatch must be true or false, got "
                                f"{mismatch_ok!r}", "bad_payload")
-        if logged and logged != unit and not mismatch_ok:
-            raise RequestError(f"submit: the log is of unit {logged!r}, not {unit!r} "
-                               "(set allow_unit_mismatch to submit it anyway)", "unit_mismatch")
-        if logged and logged != unit and who.role != "operator":
-            raise RequestError(f"submit: the log is of unit {logged!r}: only an operator may "
-                               f"store its result under {unit!r}", "forbidden")
+        if logged and logged != unit:
+            if not mismatch_ok:
+                raise RequestError(f"submit: the log is of unit {logged!r}, not {unit!r} (set "
+                                   "allow_unit_mismatch to submit it anyway)", "unit_mismatch")
+            if who.role != "operator":
+                raise RequestError(f"submit: the log is of unit {logged!r}: only an operator "
+                                   f"may store its result under {unit!r}", "forbidden")
         options = queries.check_options(req.get("options") or {})
         kind = req.get("kind", "calibrate")
         if not isinstance(kind, str):
@@ -735,12 +737,12 @@ class Service:
                  queries.int_param(params, "limit", 100, low=1, high=queries.MAX_LIST_LIMIT))
         rows = self.jobs.unit_results(serial, limit, latest_only=what == "latest")
         if not rows:
-            failed = len(self.jobs.unit_results(serial)) if what == "latest" else 0
+            failed = what == "latest" and bool(self.jobs.unit_results(serial, 1))
             raise RequestError(f"no coefficients for unit {serial!r} on instance "
-                               f"{self.instance}" + (f": its {failed} result(s) are failed "
-                                                     "fits (verdict fail); an operator may "
-                                                     "promote one (memscal promote)"
-                                                     if failed else ""), "unknown_unit")
+                               f"{self.instance}" + (": its results are failed fits (verdict "
+                                                     "fail); an operator may promote one "
+                                                     "(memscal promote)" if failed else ""),
+                               "unknown_unit")
         # the stored documents are spliced in as they are: no parse and re-encode of
         # 30 kB per entry (that was 80 % of a fetch's time)
         entries = [api.encode({"job": r["job_id"], "finished_s": r["finished_s"],
