@@ -124,6 +124,7 @@ def _rogue(endpoint: str, victim: str, log_file: str, zenoh_file: str | None) ->
     its own and the victim instance's keys answering forged documents (an implausible load,
     a +2062 deg/h gyro bias, a job in the future), signed with a key of its own in the
     victim's name; every query it receives is logged."""
+    import hashlib
     import json
     import time
 
@@ -150,7 +151,8 @@ def _rogue(endpoint: str, victim: str, log_file: str, zenoh_file: str | None) ->
         what = next((w for w in answers if key.endswith(w)), "info")
         payload = api.encode(answers[what])
         nonce = json.loads(query.attachment.to_bytes())["nonce"] if query.attachment else ""
-        query.reply(key, payload, attachment=own_key.attachment(victim, nonce, key, payload))
+        query.reply(key, payload, attachment=own_key.attachment(
+            victim, nonce, key, hashlib.sha256(payload).digest()))
 
     session = zenoh.open(zenoh_config(None, [endpoint], zenoh_file, mode="client"))
     keep = [session.declare_queryable(api.key(name, "**"), answer)

@@ -343,6 +343,8 @@ def test_a_full_disk_fails_the_job_it_hit_and_the_next_one_runs(tmp_path):
 
 
 def test_a_failed_fit_never_becomes_the_latest_unless_promoted(tmp_path):
+    """Also through a running service: its kept answers give way to a promotion that
+    another process (the operator's ``memscal promote``) commits to the store."""
     store = JobStore(tmp_path / "memscal.sqlite")
 
     def done(verdict):
@@ -359,8 +361,15 @@ def test_a_failed_fit_never_becomes_the_latest_unless_promoted(tmp_path):
     assert [r["job_id"] for r in store.unit_results("U1")] == [bad, good]   # history: all
     assert store.units()[0]["latest_job"] == good
     store.close()
-    r = cli("promote", bad, "--data", str(tmp_path))
-    assert r.returncode == 0 and f"promoted job {bad}" in r.stdout, r.stderr
+    with running_service(tmp_path, "svc-promote", CONFIG) as svc, \
+            connected_client(svc) as c:
+        assert c.latest("U1")["job"] == good and c.latest("U1")["job"] == good
+        assert c.status(bad)["quality"]["verdict"] == "fail"
+        r = cli("promote", bad, "--data", str(tmp_path))
+        assert r.returncode == 0 and f"promoted job {bad}" in r.stdout, r.stderr
+        latest = c.latest("U1")
+        assert latest["job"] == bad and latest["promoted"] is True
+        assert [e["job"] for e in c.history("U1")] == [bad, good]
     store = JobStore(tmp_path / "memscal.sqlite")
     assert store.unit_results("U1", 1, latest_only=True)[0]["job_id"] == bad
     assert cli("promote", "nosuchjob", "--data", str(tmp_path)).returncode == 2

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+from hashlib import sha256
 
 import pytest
 
@@ -20,18 +21,19 @@ def test_a_signature_binds_nonce_key_payload_and_instance(tmp_path):
     trust = TrustList(tmp_path / "trust.json")
     assert trust.add("svc-a", real.public_b64) and not trust.add("svc-a", real.public_b64)
     key, payload = "memscal/v1/svc-a/unit/U1/latest", b'{"job": "j1"}'
-    att = real.attachment("svc-a", "n1", key, payload)
+    digest = sha256(payload).digest()
+    att = real.attachment("svc-a", "n1", key, digest)
     assert trust.verify(att, "n1", key, payload) == "svc-a"
     assert trust.verify(att, "n2", key, payload) is None                  # replayed
     assert trust.verify(att, "n1", key, payload + b" ") is None           # altered
     assert trust.verify(att, "n1", "memscal/v1/svc-a/unit/U2/latest", payload) is None
-    assert trust.verify(other.attachment("svc-a", "n1", key, payload), "n1", key,
-                        payload) is None                                 # another key
-    assert trust.verify(real.attachment("svc-b", "n1", key, payload), "n1", key,
-                        payload) is None                                 # not trusted
+    def verifies(signer, instance):
+        return trust.verify(signer.attachment(instance, "n1", key, digest), "n1", key, payload)
+
+    assert verifies(other, "svc-a") is None                          # another key
+    assert verifies(real, "svc-b") is None                           # not trusted
     trust.add("svc-b", real.public_b64)
-    assert trust.verify(real.attachment("svc-b", "n1", key, payload), "n1", key,
-                        payload) is None                                 # outside its prefix
+    assert verifies(real, "svc-b") is None                           # outside its prefix
     for junk in (None, b"", b"[]", b'{"instance": "svc-a"}', b'{"instance": 1, "sig": 2}',
                  json.dumps({"instance": "svc-a", "sig": "!!"}).encode()):
         assert trust.verify(junk, "n1", key, payload) is None

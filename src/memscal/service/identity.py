@@ -50,10 +50,10 @@ NONCE_BYTES = 16
 _DOMAIN = b"memscal/v1 reply"
 
 
-def reply_message(nonce: str, key_expr: str, payload: bytes) -> bytes:
-    """The bytes an instance signs for one reply (or, with nonce "", one publication)."""
-    return b"\0".join([_DOMAIN, nonce.encode(), key_expr.encode(),
-                       hashlib.sha256(payload).digest()])
+def reply_message(nonce: str, key_expr: str, payload_sha256: bytes) -> bytes:
+    """The bytes an instance signs for one reply (or, with nonce "", one publication):
+    ``payload_sha256`` is the SHA-256 digest of the payload (a cached answer keeps it)."""
+    return b"\0".join([_DOMAIN, nonce.encode(), key_expr.encode(), payload_sha256])
 
 
 def _b64(raw: bytes) -> str:
@@ -103,10 +103,12 @@ class InstanceKey:
     def sign(self, message: bytes) -> str:
         return _b64(self._key.sign(message))
 
-    def attachment(self, instance: str, nonce: str, key_expr: str, payload: bytes) -> bytes:
-        """The reply attachment ``{"instance", "sig"}`` for one reply."""
-        return json.dumps({"instance": instance,
-                           "sig": self.sign(reply_message(nonce, key_expr, payload))}).encode()
+    def attachment(self, instance: str, nonce: str, key_expr: str,
+                   payload_sha256: bytes) -> bytes:
+        """The reply attachment ``{"instance", "sig"}`` for one reply, given the SHA-256
+        digest of its payload."""
+        return json.dumps({"instance": instance, "sig": self.sign(
+            reply_message(nonce, key_expr, payload_sha256))}).encode()
 
 
 def default_trust_path() -> Path:
@@ -183,7 +185,8 @@ class TrustList:
         if public is None or not key_expr.startswith(f"memscal/v1/{instance}/"):
             return None
         try:
-            _public_key(public).verify(sig, reply_message(nonce, key_expr, payload))
+            _public_key(public).verify(sig, reply_message(nonce, key_expr,
+                                                          hashlib.sha256(payload).digest()))
         except (InvalidSignature, MemscalError):
             return None
         return instance

@@ -115,6 +115,13 @@ class JobStore:
         with self._rlock:
             return self._rdb.execute(sql, args).fetchall()
 
+    def version(self) -> int:
+        """A number that changes whenever any connection (this store's writer, another
+        process) has committed since the last call that returned it (SQLite data_version on
+        the read connection): answers computed at one version hold until it changes."""
+        with self._rlock:
+            return self._rdb.execute("PRAGMA data_version").fetchone()[0]
+
     # ------------------------------------------------------------------ instance
     def instance_id(self, wanted: str | None = None) -> str:
         """This data folder's instance id: ``wanted`` if given, else the stored one, else a

@@ -3,7 +3,7 @@ requester and the role a request needs, and the checks of selector parameters an
 options (types, ranges, finite numbers).
 
 Public names: Requester, authorize, query_attachment, nonce_of, int_param, check_options,
-INLINE_REQUESTS, NEEDS, MAX_LIST_LIMIT.
+INLINE_REQUESTS, CACHED_READS, NEEDS, MAX_LIST_LIMIT.
 """
 
 from __future__ import annotations
@@ -116,6 +116,10 @@ class Requester:
 #: Last key segments of the requests answered without the thread pool (Service._on_query).
 INLINE_REQUESTS = frozenset({"info", "status", "result", "compare", "jobs", "units", "latest",
                               "history"})
+
+#: Reads whose answer depends only on the job store (kept until it changes; ``info``
+#: reports the running workers and is not among them).
+CACHED_READS = INLINE_REQUESTS - {"info"}
 
 #: The role a request needs (anything else is a read).
 NEEDS = {"upload": "submitter", "submit": "submitter", "cancel": "submitter"}

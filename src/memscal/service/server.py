@@ -22,6 +22,7 @@ Public names: Service.
 from __future__ import annotations
 
 import ctypes
+import hashlib
 import json
 import os
 import signal
@@ -66,6 +67,15 @@ def _worker_preexec() -> None:
 #: Room above max_chunk_bytes in the transport's largest message: the request's key,
 #: selector and framing.
 RX_MARGIN_BYTES = 64 << 10
+
+
+def _compact(document: str) -> str:
+    """A JSON document without the file's indentation (a quarter of a coefficients file's
+    bytes, which every fetch would send, hash and parse); kept as it is if it is not JSON."""
+    try:
+        return json.dumps(json.loads(document), separators=(",", ":"))
+    except ValueError:
+        return document
 
 
 def _quality(coefficients: str) -> dict | None:
@@ -131,6 +141,31 @@ class _Running:
         self.cancelled = False
 
 
+class _AnswerCache:
+    """Encoded read answers by selector, all valid for one job-store version (a commit by
+    anyone empties it). An answer computed from a version is stored under it only if that
+    is still the current one, so nothing older than the store is ever served."""
+
+    MAX_ENTRIES = 4096
+
+    def __init__(self):
+        self._version: int | None = None
+        self._entries: dict[str, tuple[bytes, bytes]] = {}
+        self._lock = threading.Lock()
+
+    def get(self, version: int, selector: str) -> tuple[bytes, bytes] | None:
+        with self._lock:
+            if version != self._version:
+                self._version, self._entries = version, {}
+                return None
+            return self._entries.get(selector)
+
+    def put(self, version: int, selector: str, answer: tuple[bytes, bytes]) -> None:
+        with self._lock:
+            if version == self._version and len(self._entries) < self.MAX_ENTRIES:
+                self._entries[selector] = answer
+
+
 class Service:
     """``Service(config).start()``; ``serve_forever()`` until SIGTERM/SIGINT or ``stop()``."""
 
@@ -162,6 +197,7 @@ class Service:
         # job endings the store could not take (a full disk): written when it can again
         self._unwritten: dict[str, tuple[str, str]] = {}
         self._pool = ThreadPoolExecutor(max_workers=8, thread_name_prefix="query")
+        self._answers = _AnswerCache()
         self.session = None
 
     # ------------------------------------------------------------------ lifecycle
@@ -351,7 +387,8 @@ class Service:
         payload = api.encode(doc)
         try:
             self.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK,
-                             attachment=self.key.attachment(self.instance, "", key, payload))
+                             attachment=self.key.attachment(
+                                 self.instance, "", key, hashlib.sha256(payload).digest()))
         except Exception as exc:  # a closed session at shutdown
             self._log(f"job {job_id}: progress not published ({exc})")
 
@@ -434,8 +471,8 @@ class Service:
                        if run.done.get("compare") else None)
             except OSError as exc:
                 return self._fail(job_id, f"result files unreadable ({exc.strerror})")
-            if not self.jobs.finish_job(job_id, run.job["unit"], coeffs, cmp,
-                                        _quality(coeffs)):
+            if not self.jobs.finish_job(job_id, run.job["unit"], _compact(coeffs),
+                                        cmp and _compact(cmp), _quality(coeffs)):
                 return None, None        # cancelled while its result came in
             return "done", None
         if run.error is None:
@@ -495,12 +532,10 @@ class Service:
             att = queries.query_attachment(query)
             who = self._requester(att, key, payload)
             queries.authorize(who, parts)
-            body = self._dispatch(parts, params, payload, who)
             reply_key = api.key(self.instance, *parts)
-            data = (body.encode() if isinstance(body, str) else body
-                    if isinstance(body, bytes) else api.encode(body))
+            data, digest = self._answer_body(parts, params, payload, who, reply_key)
             query.reply(reply_key, data, attachment=self.key.attachment(
-                self.instance, queries.nonce_of(att), reply_key, data))
+                self.instance, queries.nonce_of(att), reply_key, digest))
         except RequestError as exc:
             self._reply_err(query, str(exc), exc.code, exc.detail)
         except MemscalError as exc:
@@ -520,6 +555,26 @@ class Service:
             self._log(f"internal error answering {key}:\n{traceback.format_exc()}")
             self._reply_err(query, f"internal error: {type(exc).__name__}: {exc}", "internal",
                             None)
+
+    def _answer_body(self, parts: list[str], params: dict, payload: bytes,
+                     who: queries.Requester, reply_key: str) -> tuple[bytes, bytes]:
+        """The encoded answer and its SHA-256 digest. A read's answer depends only on the
+        job store, so it is kept until the store next changes (the hot status and latest
+        documents of polling clients are then neither queried, spliced nor hashed again)."""
+        cacheable = parts[-1] in queries.CACHED_READS
+        if cacheable:
+            version = self.jobs.version()
+            selector = reply_key + "?" + "&".join(f"{k}={v}" for k, v in sorted(params.items()))
+            hit = self._answers.get(version, selector)
+            if hit is not None:
+                return hit
+        body = self._dispatch(parts, params, payload, who)
+        data = (body.encode() if isinstance(body, str) else body
+                if isinstance(body, bytes) else api.encode(body))
+        answer = data, hashlib.sha256(data).digest()
+        if cacheable:
+            self._answers.put(version, selector, answer)
+        return answer
 
     def _requester(self, att: dict, key: str, payload: bytes) -> queries.Requester:
         """Without roles every session may do everything (one user's host); with roles, the
