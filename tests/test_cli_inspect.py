@@ -64,7 +64,7 @@ def test_errors_exit_1_and_name_channel_field_time(logs):
 
 
 @pytest.mark.parametrize("name, words", [
-    ("no_ref.mcap", "/reference/nav: required channel"),
+    ("no_ref.mcap", "no reference to calibrate against"),
     ("notes.mcap", "notes.mcap: not an MCAP file"),
     ("missing.mcap", "missing.mcap: log file not found"),
 ])

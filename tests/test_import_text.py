@@ -57,6 +57,27 @@ def test_i2nav_round_trip(tmp_path, drive, capsys):
     np.testing.assert_allclose(log.gnss.lat_rad, drive.gnss.lat_rad, rtol=0, atol=1e-15)
 
 
+def test_i2nav_gnss_alone(tmp_path, drive, capsys):
+    """IMU text and a GNSS .pos file, no .nav: a log calibrated against the GNSS."""
+    imu, nav, gnss = tmp_path / "imu.txt", tmp_path / "truth.nav", tmp_path / "gnss.pos"
+    export_i2nav(drive, imu, nav, gnss, gps_week=2300)
+    out = tmp_path / "gnss.mcap"
+    code = main(["import", "i2nav", str(imu), "--gnss", str(gnss), "--out", str(out)])
+    text = capsys.readouterr().out
+    assert code == 0, text
+    assert "reference  gnss" in text and "calibrated against /gnss/fix alone" in text
+    log = read_log(out)
+    assert log.reference is None and len(log.gnss) == len(drive.gnss)
+    np.testing.assert_allclose(log.gnss.height_m, drive.gnss.height_m, rtol=0, atol=1e-9)
+    # both given: the .nav is the reference, the fixes ride along
+    both = tmp_path / "both.mcap"
+    assert main(["import", "i2nav", str(imu), "--nav", str(nav), "--gnss", str(gnss),
+                 "--out", str(both), "--quiet"]) == 0
+    assert read_log(both).reference is not None
+    assert main(["import", "i2nav", str(imu), "--out", str(both), "--quiet"]) == 2
+    assert "needs something to calibrate against" in capsys.readouterr().err
+
+
 def test_i2nav_binary_imu(tmp_path, drive):
     imu, nav = tmp_path / "imu.bin", tmp_path / "truth.nav"
     export_i2nav(drive, imu, nav)

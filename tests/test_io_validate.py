@@ -104,8 +104,13 @@ def _plant(name):
         log.mems.counter[3000:] += 7
         return log, ("warning", MEMS, "counter", t[3000], ["7 samples missing"])
     if name == "missing reference":
+        # GNSS fixes alone are a reference (docs/gnss.md); neither is fatal
         log.reference = ReferenceNav(*[np.empty((0, *s)) for s in ((), (), (), (), (3,), (4,))])
-        return log, ("fatal", REF, "", None, ["required channel", "missing"])
+        log.gnss = None
+        return log, ("fatal", REF, "", None, ["no reference to calibrate against", "missing"])
+    if name == "only GNSS":
+        log.reference = ReferenceNav(*[np.empty((0, *s)) for s in ((), (), (), (), (3,), (4,))])
+        return log, ("info", REF, "", None, ["calibrated against /gnss/fix alone"])
     raise AssertionError(name)
 
 
@@ -113,7 +118,7 @@ DEFECTS = ["duplicated time", "backwards time", "gap", "NaN", "inf in reference"
            "deg/s declared rad/s", "deg/s, reference not turning", "gyro scale off",
            "accel in g", "rate off", "reference IMU in g", "no overlap", "partial overlap",
            "quaternion norm", "latitude in degrees", "longitude out of range", "counter jump",
-           "missing reference"]
+           "missing reference", "only GNSS"]
 
 
 @pytest.mark.parametrize("defect", DEFECTS)
@@ -159,8 +164,8 @@ def test_missing_reference_channel_in_a_file(tmp_path):
     path = tmp_path / "mems_only.mcap"
     with LogWriter(path, log.metadata) as w:
         w.write_mems(log.mems)
-    with pytest.raises(LogFormatError, match=r"mems_only.mcap: no samples on channel "
-                                             r"/reference/nav \(reference navigation"):
+    with pytest.raises(LogFormatError, match=r"mems_only.mcap: no samples on /reference/nav "
+                                             r"nor on /gnss/fix"):
         read_log(path)
     report = analyze_file(path)
     assert report.exit_code == 2

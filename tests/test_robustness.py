@@ -9,6 +9,7 @@ import functools
 import json
 import subprocess
 import sys
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -114,13 +115,15 @@ def test_command_line_applies_the_stored_offset_as_the_library_does(tmp_path):
 
 
 @pytest.mark.slow
-def test_every_entry_point_gives_the_same_coefficients(tmp_path):
+@pytest.mark.parametrize("against", ["ins", "gnss"])
+def test_every_entry_point_gives_the_same_coefficients(tmp_path, against):
     """One log with a stored MEMS time offset (stamps 40 ms late): the library on the log in
     memory, ``memscal calibrate`` on the file, ``compare``'s smoother and a service job give
     the same coefficients. The library and compare solve the log in memory, the command and
     the service stream the file; all run graph.stream's one path, so they agree to round-off
     (0.001 sigma is far below any change of model or setting: 0.01 sigma moves under a
-    changed chunk size)."""
+    changed chunk size). Also for the same log without its reference INS (calibrated
+    against its GNSS fixes: one alignment and offset search in every entry point)."""
     from memscal.coefficients import CoefficientSet, load_coefficients
     from memscal.compare import coefficient_vector, run_comparison
     from memscal.io.reader import read_log
@@ -130,9 +133,11 @@ def test_every_entry_point_gives_the_same_coefficients(tmp_path):
 
     sim = simulate_independent(IndependentConfig(
         seed=5, driving_s=300.0, stationary_s=60.0, mems=StreamTiming(200.0, stamp_delay_s=0.04)))
+    log = sim.log if against == "ins" else replace(sim.log, reference=None, reference_imu=None)
     log_path, out = tmp_path / "d.mcap", tmp_path / "r.json"
-    write_log(log_path, sim.log)
-    lib = calibrate(sim.log, SmootherConfig())
+    write_log(log_path, log)
+    lib = calibrate(log, SmootherConfig())
+    assert lib.report["reference_kind"] == against
     found = {}
     proc = subprocess.run([sys.executable, "-m", "memscal", "calibrate", str(log_path),
                            "--out", str(out), "--quiet"], capture_output=True, text=True,

@@ -292,6 +292,7 @@ def test_upload_resumes_after_client_killed(client, service, tmp_path):
     assert client.wait(job["id"], timeout_s=120)["state"] == "done"
 
 
+@pytest.mark.slow
 def test_sigkill_mid_job_then_restart_completes(tmp_path):
     """SIGKILL the service while a job solves (a second one queued): its worker dies with
     it; after a restart on the same data both jobs complete, the earlier result is still

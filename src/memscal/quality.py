@@ -143,6 +143,8 @@ def summary_lines(quality: dict) -> list[str]:
     fams = ", ".join(f"{k} {v:.2f}" for k, v in quality["chi2_per_dim"].items())
     out = [f"fit: {quality['verdict'].upper()} (chi2/dim: {fams})"]
     out += [f"  {r}" for r in quality["reasons"]]
-    if quality["verdict"] == "fail":
+    if any(v > FAIL_CHI2_PER_DIM for v in quality["chi2_per_dim"].values()):
         out.append("  the data contradict this model: the sigmas above are NOT reliable")
+    elif quality["verdict"] == "fail":
+        out.append("  this result must not replace the unit's coefficients (reasons above)")
     return out

@@ -27,8 +27,10 @@ converting units and frames (ROS ENU/FLU -> NED/FRD), then check it like `memsca
   ros2   BAG.mcap: --mems-topic (sensor_msgs/Imu), reference from --reference-fix-topic
          (NavSatFix) and --reference-attitude-topic (Odometry or Imu); optional
          --reference-imu-topic, --gnss-topic. --list-topics shows what the bag holds.
-  i2nav  IMU.txt NAV.nav [GNSS.pos]: KF-GINS/OB_GINS text (IMU: GPS s, dtheta rad,
-         dvel m/s [, odometer]; .nav: week, s, lat, lon deg, h, vn ve vd, roll pitch yaw deg).
+  i2nav  IMU.txt [--nav NAV.nav] [--gnss GNSS.pos] (or IMU.txt NAV.nav [GNSS.pos]):
+         KF-GINS/OB_GINS text (IMU: GPS s, dtheta rad, dvel m/s [, odometer]; .nav: week, s,
+         lat, lon deg, h, vn ve vd, roll pitch yaw deg; GNSS: s, lat, lon deg, h, sdN sdE
+         sdU m). With GNSS and no .nav the log is calibrated against the GNSS alone.
   csv    MEMS.csv REFERENCE.csv with a header row; --mems-columns/--reference-columns map
          fields to column names (time,gx,gy,gz,ax,ay,az / time,lat,lon,height,vn,ve,vd,roll,
          pitch,yaw); units by --time-unit, --gyro-unit, --accel-unit, --angle-unit.
@@ -101,6 +103,11 @@ def register(subparsers) -> None:
     r.add_argument("--gnss-topic", help="GNSS fixes (sensor_msgs/msg/NavSatFix)")
     r.add_argument("--time-source", choices=("header", "log"), default="header",
                    help="message time: header.stamp (default) or the MCAP log time")
+    n = p.add_argument_group("i2nav")
+    n.add_argument("--nav", metavar="NAV.nav", help="reference solution (.nav, 11 columns)")
+    n.add_argument("--gnss", metavar="GNSS.pos",
+                   help="GNSS positions (t lat lon h sdN sdE sdU); without --nav the log is "
+                        "calibrated against them alone")
     c = p.add_argument_group("csv")
     c.add_argument("--mems-columns", metavar="MAP", help="e.g. time=t,gx=wx,gy=wy,... ")
     c.add_argument("--reference-columns", metavar="MAP", help="e.g. time=t,lat=latitude,...")
@@ -131,24 +138,36 @@ def _read_ros2(args, progress) -> dict:
                         args.reference_imu_topic, args.gnss_topic, args.mems_frame,
                         args.time_source)
     parts = import_ros2(bag, topics, args.mems_rate_hz, args.reference_imu_rate_hz, progress)
-    if parts["reference"] is None:
-        raise MemscalError("import ros2 needs a reference: --reference-fix-topic and "
-                           "--reference-attitude-topic")
+    if parts["reference"] is None and parts["gnss"] is None:
+        raise MemscalError("import ros2 needs something to calibrate against: a reference "
+                           "(--reference-fix-topic and --reference-attitude-topic) or GNSS "
+                           "fixes (--gnss-topic)")
     return {**parts, "time_base": args.time_base or "unix", "source": f"ros2 bag {bag}"}
 
 
 def _read_i2nav(args, progress) -> dict:
     from memscal.importers import i2nav
-    files = _inputs(args, 2, 3, "IMU.txt NAV.nav [GNSS.pos]")
+    files = _inputs(args, 1, 3, "IMU.txt [NAV.nav [GNSS.pos]] (or --nav, --gnss)")
+    nav = args.nav or (files[1] if len(files) >= 2 else None)
+    gnss_file = args.gnss or (files[2] if len(files) == 3 else None)
+    if (args.nav and len(files) >= 2) or (args.gnss and len(files) == 3):
+        raise MemscalError("import i2nav: give the .nav and GNSS files either as inputs or "
+                           "with --nav/--gnss, not both")
+    if nav is None and gnss_file is None:
+        raise MemscalError("import i2nav needs something to calibrate against: a reference "
+                           "NAV.nav (--nav) or GNSS fixes (--gnss GNSS.pos), or both")
     progress("read IMU", 0.0)
     mems = i2nav.read_imu(files[0])
-    progress("read .nav", 0.6)
-    reference, week = i2nav.read_nav(files[1])
-    gnss = i2nav.read_gnss(files[2]) if len(files) == 3 else None
+    reference, week = None, None
+    if nav is not None:
+        progress("read .nav", 0.6)
+        reference, week = i2nav.read_nav(nav)
+    gnss = i2nav.read_gnss(gnss_file) if gnss_file is not None else None
     progress("read", 1.0)
+    used = [files[0], *(f for f in (nav, gnss_file) if f is not None)]
     return {"mems": mems, "reference": reference, "reference_imu": None, "gnss": gnss,
-            "time_base": args.time_base or "gps", "source": f"i2nav {' '.join(files)}",
-            "extra": {"gps_week": week}}
+            "time_base": args.time_base or "gps", "source": f"i2nav {' '.join(used)}",
+            "extra": {} if week is None else {"gps_week": week}}
 
 
 def _read_csv(args, progress) -> dict:
@@ -202,7 +221,8 @@ def run(args) -> int:
     if not args.quiet or report.exit_code:
         print(format_report(report))
     print(f"memscal import: wrote {args.out}: {len(log.mems)} MEMS samples, "
-          f"{len(log.reference)} reference solutions"
+          + (f"{len(log.reference)} reference solutions" if log.reference is not None
+             else f"{len(log.gnss)} GNSS fixes (no reference INS)")
           + (f", MEMS time offset {log.metadata.mems_time_offset_s * 1e3:.3f} ms"
              if log.metadata.mems_time_offset_s is not None else ""))
     fatal = [f for f in report.findings if f.severity == "fatal"]

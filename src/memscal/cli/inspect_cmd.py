@@ -3,7 +3,8 @@
 Prints the file's metadata, its channels (topic, schema, messages, samples, measured vs
 declared rate, duration, first/last time), the time gaps and the validation findings of
 memscal.io.validate. Exit status: 0 without fatal or error findings, 1 with errors, 2 with a
-fatal finding (unreadable file, missing MEMS or reference channel, no time overlap).
+fatal finding (unreadable file, missing MEMS channel, neither a reference nor GNSS fixes,
+no time overlap).
 
 Public names: register(subparsers), run(args) -> int, format_report(LogReport) -> str
 """
@@ -27,6 +28,13 @@ backwards or repeated, NaN/inf, rates off the declared ones, deg/s or g where ra
 are declared, non-unit quaternions, latitude/longitude out of range, MEMS and reference times
 that do not overlap. Exit status 0: usable; 1: errors; 2: fatal (not usable or not readable).
 """
+
+
+REFERENCE_KINDS = {
+    "ins": "ins: a reference navigation solution (/reference/nav)",
+    "gnss": "gnss: GNSS fixes alone (/gnss/fix: position, velocity if given; no attitude)",
+    "none": "none: nothing to calibrate against",
+}
 
 
 def register(subparsers) -> None:
@@ -96,6 +104,7 @@ def format_report(report: LogReport) -> str:
     out += _metadata_lines(report)
     if report.metadata is not None:
         out += _channel_lines(report)
+        out += ["", "reference  " + REFERENCE_KINDS[report.reference_kind]]
     counts = ", ".join(f"{report.count(s)} {s}" for s in ("fatal", "error", "warning", "info"))
     out += ["", f"findings   {counts}"]
     out += [f"  {f.severity:<8} {f.message}" for f in report.findings]

@@ -99,10 +99,14 @@ def run_comparison(log, *, truth: CoefficientSet | None = None,
     ``partial(fraction, estimate)`` receives the smoother's partial estimates
     (memscal.graph.smoother.PartialEstimate) while it streams."""
     from memscal.ekf import EkfConfig, run_ekf
+    from memscal.gnss_reference import reference_kind, with_gnss_reference
     from memscal.graph import SmootherConfig, calibrate
     from memscal.nav import metrics
     from memscal.nav.free_inertial import free_inertial
 
+    if reference_kind(log) != "ins":
+        # one alignment and time-offset search for both estimators and the free-inertial runs
+        log = with_gnss_reference(log)
     report = progress or (lambda phase, frac: None)
     t_all = time.perf_counter()
     report("smoother", 0.0)
@@ -176,7 +180,8 @@ def run_comparison(log, *, truth: CoefficientSet | None = None,
                 "end_s": float(log.mems.time_s[-1]), "span_s": span,
                 "stationary_end_s": meta.stationary_end_s,
                 "data": "factory_applied" if applied else "raw",
-                "reference_imu": log.reference_imu is not None},
+                "reference_imu": log.reference_imu is not None,
+                "reference_kind": reference_kind(log)},
         "inputs": dict(inputs or {}),
         "units": {"gyro_bias": "rad/s", "accel_bias": "m/s^2", "gyro_matrix": "1",
                   "accel_matrix": "1", "time": "s", "ds": "m",

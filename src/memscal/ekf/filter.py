@@ -44,6 +44,7 @@ from numba import njit
 from memscal import reference_model as REF
 from memscal.coefficients import CoefficientSet, GaussMarkov, SensorCoefficients
 from memscal.errors import MemscalError
+from memscal.gnss_reference import gnss_config, reference_kind, with_gnss_reference
 from memscal.imu_models import UNKNOWN
 from memscal.io.records import CalibrationLog, ImuSamples
 from memscal.nav import earth, increments, strapdown, transform
@@ -503,6 +504,9 @@ def run_ekf(log: CalibrationLog, config: EkfConfig | None = None,
     cfg = config or EkfConfig()
     t_wall = _time.perf_counter()
     report_progress = progress or (lambda phase, frac: None)
+    if reference_kind(log) != "ins":
+        log = with_gnss_reference(log, cfg.estimate_time_offset)
+        cfg = gnss_config(cfg, log)
     log = log.on_reference_clock(cfg.regularize_stamps)
     noise_report = {"source": "the prior", "identified": None}
     if cfg.identify_noise and needs_noise(factory, log.metadata):

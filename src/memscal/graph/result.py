@@ -39,6 +39,8 @@ class CalibrationResult:
     @classmethod
     def build(cls, smoother, est, cov, graph, kinds, m, lin, history,
               rb_cov=None) -> CalibrationResult:
+        from memscal.graph.smoother import MAX_OUTLIER_FRACTION, OUTLIER_CHI2_PER_DIM
+
         c = est.atVector(fx.C_KEY)
         prior = smoother.prior
         prior_mean, prior_sigma = prior.mean, prior.marginal_sigma()
@@ -105,6 +107,17 @@ class CalibrationResult:
             "gauss_markov_identified": {"method": "eq. 6 on the smoothed per-keyframe drift",
                                         "gyro": gm_g.to_json(), "accel": gm_a.to_json()},
             "residuals": residuals,
+            # what the log was calibrated against: a reference INS, or GNSS fixes alone
+            # (memscal.gnss_reference: the alignment that gave the starting attitude)
+            "reference_kind": meta.extra.get("reference_kind", "ins"),
+            "reference_outliers": {
+                "rejected": [smoother.rejected[k] for k in sorted(smoother.rejected)],
+                "gate_chi2_per_dim": OUTLIER_CHI2_PER_DIM,
+                "max_fraction": MAX_OUTLIER_FRACTION,
+                "note": "a keyframe whose reference factor's chi2 exceeded the gate (times "
+                        "its family's median chi2/dim where above 1) after the first solve "
+                        "left the reference factors; the log was solved again without it"},
+            "gnss_alignment": meta.extra.get("gnss_alignment"),
             "solver": {
                 "keyframes": int(smoother.kf.size), "keyframe_dt_s": kf_dt,
                 "chunk_keyframes": cfg.chunk_keyframes, "isam2_chunks": len(smoother.partials),
@@ -117,7 +130,8 @@ class CalibrationResult:
                                  "increments": cfg.use_increments,
                                  "standstill": cfg.use_standstill,
                                  "increments_from": "reference IMU" if "rimu_w" in m
-                                 else "reference attitude and velocity"},
+                                 else "GNSS fixes" if meta.extra.get("reference_kind")
+                                 == "gnss" else "reference attitude and velocity"},
             },
             "reference_imu_bias": {
                 "estimate": rb, "sigma": rb_sigma,
@@ -285,7 +299,10 @@ def _diagnostics(smoother, m: dict, c: np.ndarray, prior_mean: np.ndarray,
     # the raw MEMS rotations (the estimate may have absorbed part of a wrong mapping)
     cs = np.cumsum(m["split"].dtheta_rad, axis=0)
     rel = m["split"].index
-    axes = diagnose.axis_mapping((cs[rel[1:]] - cs[rel[:-1]])[both], theta_ref[both])
+    # against GNSS alone the reference attitude is a stand-in made from the MEMS's own
+    # rotations (memscal.gnss_reference): no independent axis map to compare with
+    axes = None if smoother.meta.extra.get("reference_kind") == "gnss" else \
+        diagnose.axis_mapping((cs[rel[1:]] - cs[rel[:-1]])[both], theta_ref[both])
     lever = lever_arm_fit(smoother.meta, m)
     xc = None
     rimu = smoother._rimu.get()
@@ -365,10 +382,17 @@ def _causes(report: dict) -> list[tuple[str, str]]:
         out.append(("info", f"reference error model adapted to the residuals ({rm['why']}): "
                     f"{words} of the reported sigmas (report.reference_model)"))
     to = report["time_offset"]
-    if to["estimated"] and abs(to["estimated_s"]) > max(1e-3, 5 * to["sigma_s"]):
-        out.append(("info", f"time offset: the MEMS stamps are {to['estimated_s'] * 1e3:+.2f} "
-                    "ms off the reference beyond the declared offset (estimated and applied; "
+    found = to["total_s"] - (to["declared_by_log_s"] or 0.0)
+    if to["estimated"] and abs(found) > max(1e-3, 5 * to["sigma_s"]):
+        out.append(("info", f"time offset: the MEMS stamps are {found * 1e3:+.2f} ms off the "
+                    "reference beyond the offset the log declares (estimated and applied; "
                     "declare it in the log)"))
+    rej = report["reference_outliers"]["rejected"]
+    if rej:
+        times = ", ".join(f"{r['time_s']:.1f}" for r in rej[:5])
+        out.append(("info", f"reference outliers: {len(rej)} keyframe(s) left out of the "
+                    f"reference factors, their chi2 beyond the gate (t = {times}"
+                    f"{' ...' if len(rej) > 5 else ''} s; report.reference_outliers)"))
     return out
 
 
@@ -388,8 +412,12 @@ def _time_offset_report(smoother, c: np.ndarray, sig: np.ndarray) -> dict:
     """The MEMS-to-reference time offset: declared by the log, estimated on top of it."""
     declared = smoother.meta.mems_time_offset_s
     tau, s = float(c[fx.SL_TAU][0]), float(sig[fx.SL_TAU][0])
+    gnss = smoother.meta.extra.get("gnss_alignment") or {}
     return {"declared_s": declared, "estimated_s": tau, "sigma_s": s,
             "total_s": (declared or 0.0) + tau,
+            # against GNSS alone "declared" includes the coarse search's (gnss_reference)
+            "declared_by_log_s": gnss.get("time_offset_declared_by_log_s", declared),
+            "coarse_s": gnss.get("time_offset_coarse_s"),
             "estimated": smoother.cfg.estimate_time_offset,
             "prior_sigma_s": float(smoother.prior.sigma[fx.SL_TAU][0]),
             "meaning": "t_mems + total = t_reference for the same motion (the metadata's "

@@ -54,6 +54,19 @@ class PartialEstimate:
 #: none once the fit's correction is within this Mahalanobis length of zero.
 LEVER_ARM_ROUNDS = 3
 LEVER_ARM_CONVERGENCE = 1.0
+#: Reference outliers (a GNSS fix that jumps, a glitch of the reference INS): after the
+#: first full solve, the reference factors whose chi2 exceeds this many times their
+#: dimension, times the median chi2/dim of their family where that is above 1 (a mis-scaled
+#: model is the adaptation's business, not an outlier), are the candidates. Those within a
+#: factor OUTLIER_SPREAD of the largest take their keyframes out of the reference factors
+#: and the log is solved again (an outlier pulls its neighbours' residuals up too: they go
+#: free once it is out), up to OUTLIER_ROUNDS times. Under a true model a 3-dim factor
+#: passes 12 x 3 = 36 with probability 1 - 1e-7. Where more than MAX_OUTLIER_FRACTION of a
+#: family are candidates, none goes: that is the model, not outliers.
+OUTLIER_CHI2_PER_DIM = 12.0
+OUTLIER_SPREAD = 4.0
+OUTLIER_ROUNDS = 5
+MAX_OUTLIER_FRACTION = 0.05
 #: The largest time offset (s) the MEMS stamps are moved by when relinearizing; larger
 #: offsets are declared in the log (mems_time_offset_s).
 TAU_LIN_MAX_S = 0.1
@@ -210,6 +223,10 @@ class Smoother:
         self._chunks_done = 0
         self._run_of: dict[int, int] = {}   # keyframe at rest -> first keyframe of its stretch
         self._standstill_factors: dict[int, list[int]] = {}  # stretch -> indices in the graph
+        # reference outliers: keyframe -> why it left the reference factors; and the
+        # keyframe each reference factor of the last graph observes
+        self.rejected: dict[int, dict] = {}
+        self._reference_factor_kf: dict[int, int] = {}
 
     def start_from_coarse(self, coarse: dict | None) -> None:
         """Linearize the first chunks at the coarse-stage biases (memscal.graph.coarse)
@@ -470,6 +487,8 @@ class Smoother:
             kinds.append(kind)
             return len(kinds) - 1            # the factor's index in this graph
 
+        self._reference_factor_kf = {}
+
         ld = lin.as_dict()
         ld_prev = ld if lin_prev is None else lin_prev.as_dict()
         refk = m["ref"]
@@ -586,7 +605,7 @@ class Smoother:
                                           ("pos", cfg.use_position, fx.EP, refk.pos_cov_e),
                                           ("vel", cfg.use_velocity, fx.EV, refk.vel_cov_e))}
         for j in range(start, n_kf):
-            if not m["on_ref"][j]:
+            if not m["on_ref"][j] or lo + j in self.rejected:
                 continue
             k, t = lo + j, float(m["times"][j])
             white = {}
@@ -609,13 +628,12 @@ class Smoother:
                 key = fx.X(k)
                 xhat = (values.atPose3(key) if values.exists(key) else
                         gtsam.Pose3(gtsam.Rot3(refk.rot_be[j]), refk.pos_e[j]))
-                add(fx.reference_pose_observation(k, xhat, refk.rot_be[j], refk.pos_e[j],
-                                                  white.get("att", eye), white.get("pos", eye),
-                                                  use_att, cfg.use_position),
-                    "reference_pose")
+                self._reference_factor_kf[add(fx.reference_pose_observation(
+                    k, xhat, refk.rot_be[j], refk.pos_e[j], white.get("att", eye),
+                    white.get("pos", eye), use_att, cfg.use_position), "reference_pose")] = k
             if cfg.use_velocity:
-                add(fx.reference_velocity_observation(k, refk.vel_e[j], white["vel"]),
-                    "reference_velocity")
+                self._reference_factor_kf[add(fx.reference_velocity_observation(
+                    k, refk.vel_e[j], white["vel"]), "reference_velocity")] = k
             prev = {"k": k, "t": t}
         self._prev_ref = prev
 
@@ -633,7 +651,7 @@ class Smoother:
         if first:
             self._prev_ref = None
         prev = self._prev_ref
-        js = [j for j in range(start, n_kf) if m["on_ref"][j]]
+        js = [j for j in range(start, n_kf) if m["on_ref"][j] and lo + j not in self.rejected]
         heres = [{"k": lo + j, "t": float(m["times"][j]), "rot": refk.rot_be[j],
                   "pos": refk.pos_e[j], "vel": refk.vel_e[j]} for j in js]
         prevs = [prev, *heres[:-1]]
@@ -661,14 +679,14 @@ class Smoother:
             if i in step_of:
                 n = step_of[i]
                 if use_att or cfg.use_position:
-                    add(fx.reference_pose_gm_factor(
+                    self._reference_factor_kf[add(fx.reference_pose_gm_factor(
                         prev["k"], xhat(prev), xhat(here), prev["rot"], prev["pos"],
                         here["rot"], here["pos"], pa[n], pp[n], w_att[n], w_pos[n],
-                        use_att, cfg.use_position, k_next=k), "reference_pose")
+                        use_att, cfg.use_position, k_next=k), "reference_pose")] = k
                 if cfg.use_velocity:
-                    add(fx.reference_velocity_gm_factor(prev["k"], prev["vel"], here["vel"],
-                                                        pv[n], w_vel[n], k_next=k),
-                        "reference_velocity")
+                    self._reference_factor_kf[add(fx.reference_velocity_gm_factor(
+                        prev["k"], prev["vel"], here["vel"], pv[n], w_vel[n], k_next=k),
+                        "reference_velocity")] = k
             else:
                 # stationary prior of the first keyframe, or (inflated model) every keyframe
                 f_att, f_pos, f_vel = (_absolute_scale(gm_ref, cfg.reference.family(f),
@@ -676,11 +694,11 @@ class Smoother:
                 if use_att or cfg.use_position:
                     att = refk.att_cov_b[j] * f_att if use_att else np.eye(3) * 1e4
                     pos = refk.pos_cov_b[j] * f_pos if cfg.use_position else np.eye(3) * 1e12
-                    add(fx.pose_prior(k, refk.rot_be[j], refk.pos_e[j], att, pos),
-                        "reference_pose")
+                    self._reference_factor_kf[add(fx.pose_prior(
+                        k, refk.rot_be[j], refk.pos_e[j], att, pos), "reference_pose")] = k
                 if cfg.use_velocity:
-                    add(fx.velocity_prior(k, refk.vel_e[j], refk.vel_cov_e[j] * f_vel),
-                        "reference_velocity")
+                    self._reference_factor_kf[add(fx.velocity_prior(
+                        k, refk.vel_e[j], refk.vel_cov_e[j] * f_vel), "reference_velocity")] = k
         prev = heres[-1] if heres else prev
         self._prev_ref = prev
 
@@ -947,6 +965,42 @@ class Smoother:
                 return f"{name} chi2/dim {r['chi2_per_dim']:.2f} under the assumed model"
         return None
 
+    def _outliers(self, graph, est, kinds) -> dict[int, dict]:
+        """Keyframes whose reference factors fail the outlier gate (OUTLIER_CHI2_PER_DIM)."""
+        found: dict[int, dict] = {}
+        t = self.kf.time_s
+        for family in ("reference_pose", "reference_velocity"):
+            idx = [i for i, kd in enumerate(kinds)
+                   if kd == family and i in self._reference_factor_kf]
+            if not idx:
+                continue
+            chi2 = np.array([2.0 * graph.at(i).error(est) for i in idx])
+            dim = np.array([graph.at(i).dim() for i in idx], float)
+            scale = max(1.0, float(np.median(chi2 / dim)))
+            over = chi2 / (OUTLIER_CHI2_PER_DIM * scale * dim)
+            bad = np.flatnonzero(over > 1.0)
+            if bad.size == 0 or bad.size > MAX_OUTLIER_FRACTION * len(idx):
+                continue
+            for b in bad[over[bad] >= over[bad].max() / OUTLIER_SPREAD]:
+                k = self._reference_factor_kf[idx[b]]
+                found.setdefault(k, {"time_s": float(t[k]), "factor": family,
+                                     "chi2": float(chi2[b]), "dim": int(dim[b]),
+                                     "family_median_chi2_per_dim": scale})
+        return found
+
+    def _reject_outliers(self, solved: tuple, sigma, history) -> tuple:
+        """Reference keyframes failing the gate leave the reference factors and the log is
+        solved again, until none fails (OUTLIER_ROUNDS at most); ``solved`` as in
+        _estimate_lever_arm."""
+        for _ in range(OUTLIER_ROUNDS):
+            est, _, graph, kinds, _, lin, c_lin = solved
+            found = self._outliers(graph, est, kinds)
+            if not found:
+                break
+            self.rejected.update(found)
+            solved = self._relinearize(est, lin, c_lin, sigma, history, 0)
+        return solved
+
     def _estimate_lever_arm(self, solved: tuple, sigma, history, rnd) -> tuple:
         """Outer rounds for the lever arm: its fit to the velocity changes of the keyframe
         intervals (memscal.graph.result.lever_arm_fit: ``Delta[R (omega x dl)]``) moves the
@@ -1054,6 +1108,9 @@ class Smoother:
         for rnd in range(rounds + 1):
             est, cov_of, graph, kinds, m, lin, c_lin = self._relinearize(
                 est, lin, c_lin, sigma, history, rnd)
+            if rnd == 0:
+                est, cov_of, graph, kinds, m, lin, c_lin = self._reject_outliers(
+                    (est, cov_of, graph, kinds, m, lin, c_lin), sigma, history)
             if rnd == 0 and adapt:
                 why = self._contradicted(graph, est, kinds)
                 if self.cfg.adapt_reference_errors == "auto" and why is None:

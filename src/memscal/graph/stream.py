@@ -16,6 +16,7 @@ from dataclasses import replace
 import numpy as np
 
 from memscal.coefficients import CoefficientSet
+from memscal.gnss_reference import gnss_config, reference_kind, with_gnss_reference
 from memscal.graph import factors as fx
 from memscal.graph.coarse import coarse_biases, coarse_mounting, needs_coarse
 from memscal.graph.config import SmootherConfig
@@ -66,8 +67,12 @@ def _run(meta: LogMetadata, batches: Iterable[tuple[str, object]], cfg: Smoother
 def calibrate(log: CalibrationLog, config: SmootherConfig | None = None,
               factory: CoefficientSet | None = None, progress=None):
     """Calibrate a log held in memory: its streams are fed in time slices of one chunk,
-    as a file's batches would be."""
+    as a file's batches would be. A log with GNSS fixes and no reference attitude is
+    calibrated against the GNSS (memscal.gnss_reference)."""
     cfg = config or SmootherConfig()
+    if reference_kind(log) != "ins":
+        log = with_gnss_reference(log, cfg.estimate_time_offset)
+        cfg = gnss_config(cfg, log)
     step_s = cfg.chunk_keyframes * cfg.keyframe_dt_s
     streams = {"mems": log.mems, "reference": log.reference,
                "reference_imu": log.reference_imu}
@@ -110,6 +115,10 @@ def calibrate_file(path: str | os.PathLike, config: SmootherConfig | None = None
         from memscal.noise.model import with_noise_prior
 
         factory, meta = with_noise_prior(factory, meta, noise)
+    if S.TOPIC_GNSS in chans and not _reference_has_attitude(reader, chans):
+        # against the GNSS alone: the alignment needs the whole drive, held in memory
+        log = replace(reader.read(), metadata=meta)
+        return calibrate(log, cfg, factory, progress)
     kinds = {S.TOPIC_MEMS: "mems", S.TOPIC_REFERENCE: "reference",
              S.TOPIC_REFERENCE_IMU: "reference_imu"}
     topics = [t for t in kinds if t in chans and (t != S.TOPIC_REFERENCE_IMU
@@ -138,6 +147,17 @@ def calibrate_file(path: str | os.PathLike, config: SmootherConfig | None = None
 
     return _run(meta, batches(), cfg, factory, progress, end, counts, identified,
                 head if mems_ch is not None else None)
+
+
+def _reference_has_attitude(reader, chans) -> bool:
+    """Whether the file's reference solution has an attitude (its first batch's)."""
+    from memscal.io import schemas as S
+
+    if S.TOPIC_REFERENCE not in chans:
+        return False
+    for _, rec in reader.iter_batches([S.TOPIC_REFERENCE]):
+        return bool(np.all(np.isfinite(rec.quat_bn)))
+    return False
 
 
 def _head(reader, end_s: float):

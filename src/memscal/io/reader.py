@@ -460,13 +460,18 @@ class LogReader:
         for topic, (cls, _) in _RECORD_TYPES.items():
             if cols[topic].n:
                 records[topic] = cls(**cols[topic].arrays())
+        cut = "" if self.complete else " (the file is not complete: cut or unclosed)"
         for topic in S.REQUIRED_TOPICS:
             if topic not in records:
-                cut = "" if self.complete else " (the file is not complete: cut or unclosed)"
                 raise LogFormatError(f"{self._src}: no samples on channel {topic} "
                                      f"({S.TOPIC_TITLES[topic]}){cut}; a calibration log needs "
-                                     f"{S.TOPIC_MEMS} and {S.TOPIC_REFERENCE}")
-        return CalibrationLog(self.metadata, records[S.TOPIC_MEMS], records[S.TOPIC_REFERENCE],
+                                     f"{S.TOPIC_MEMS}")
+        if not any(t in records for t in S.REFERENCE_TOPICS):
+            raise LogFormatError(f"{self._src}: no samples on {S.TOPIC_REFERENCE} nor on "
+                                 f"{S.TOPIC_GNSS}{cut}; a calibration log needs a reference "
+                                 "INS or GNSS fixes to calibrate against")
+        return CalibrationLog(self.metadata, records[S.TOPIC_MEMS],
+                              records.get(S.TOPIC_REFERENCE),
                               records.get(S.TOPIC_REFERENCE_IMU), records.get(S.TOPIC_GNSS))
 
     def channels(self) -> list[ChannelInfo]:

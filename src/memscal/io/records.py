@@ -184,9 +184,11 @@ class LogMetadata:
     """What the log says about the unit and the set-up.
 
     lever_arm_m: position of the MEMS sensor origin relative to the reference INS origin, in
-        reference body axes (FRD), m.
+        reference body axes (FRD), m. Without a reference INS: relative to the GNSS antenna,
+        in vehicle axes (FRD).
     mounting_rpy_rad: roll, pitch, yaw (rad) of the MEMS sensor axes relative to the reference
-        body axes (a guess; the calibration refines residual misalignment).
+        body axes (without a reference INS: the vehicle's) (a guess; the calibration refines
+        residual misalignment).
     factory_coefficients: coefficients document (docs/coefficients.md) already applied to the
         MEMS data by the unit itself, or None if the data are raw.
     stationary_end_s: end of the initial stationary (alignment) part, s, if known.
@@ -229,11 +231,12 @@ class LogMetadata:
 
 @dataclass
 class CalibrationLog:
-    """One drive: MEMS samples, the reference solution, optional reference IMU and GNSS."""
+    """One drive: MEMS samples, the reference solution (None: calibrated against the GNSS
+    fixes alone, memscal.gnss_reference), optional reference IMU and GNSS."""
 
     metadata: LogMetadata
     mems: ImuSamples
-    reference: ReferenceNav
+    reference: ReferenceNav | None
     reference_imu: ImuSamples | None = None
     gnss: GnssFixes | None = None
 

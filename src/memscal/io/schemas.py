@@ -12,7 +12,7 @@ Public names:
     Field, BatchSchema               field and message descriptions (name, dtype, width)
     IMU_INCREMENTS, IMU_RATES, REFERENCE_NAV, GNSS_FIX   the four batch schemas
     TOPIC_SCHEMAS                    topic -> schemas accepted on it
-    DATA_TOPICS, REQUIRED_TOPICS
+    DATA_TOPICS, REQUIRED_TOPICS, REFERENCE_TOPICS
     metadata_to_record(LogMetadata) -> dict[str, str]
     metadata_from_record(dict[str, str], source) -> (LogMetadata, format string)
     metadata_to_dict(LogMetadata) -> dict; json_default; check_format(fmt, source)
@@ -161,7 +161,10 @@ TOPIC_SCHEMAS: dict[str, tuple[BatchSchema, ...]] = {
     TOPIC_GNSS: (GNSS_FIX,),
 }
 DATA_TOPICS = tuple(TOPIC_SCHEMAS)
-REQUIRED_TOPICS = (TOPIC_MEMS, TOPIC_REFERENCE)
+REQUIRED_TOPICS = (TOPIC_MEMS,)
+#: A log needs one of these to calibrate against: a reference INS, or GNSS fixes alone
+#: (memscal.gnss_reference).
+REFERENCE_TOPICS = (TOPIC_REFERENCE, TOPIC_GNSS)
 #: What each data topic is, for messages.
 TOPIC_TITLES = {
     TOPIC_MEMS: "MEMS IMU samples",

@@ -132,6 +132,14 @@ class LogReport:
         """2 with a fatal finding, 1 with an error, else 0."""
         return 2 if self.count("fatal") else 1 if self.count("error") else 0
 
+    @property
+    def reference_kind(self) -> str:
+        """What the log is calibrated against: "ins" (a reference navigation solution),
+        "gnss" (GNSS fixes alone, memscal.gnss_reference) or "none"."""
+        have = {c.topic for c in self.channels if c.samples}
+        return ("ins" if S.TOPIC_REFERENCE in have else
+                "gnss" if S.TOPIC_GNSS in have else "none")
+
     def to_dict(self) -> dict:
         """A JSON-able document (NaN and inf become None)."""
         doc = {"path": self.path, "file_size_bytes": self.file_size, "format": self.format,
@@ -139,6 +147,7 @@ class LogReport:
                "metadata": None if self.metadata is None else S.metadata_to_dict(self.metadata),
                "channels": [dict(asdict(c), duration_s=c.duration_s) for c in self.channels],
                "findings": [asdict(f) for f in self.findings],
+               "reference_kind": self.reference_kind,
                "counts": {s: self.count(s) for s in SEVERITIES}, "exit_code": self.exit_code}
         return _clean(doc)
 
@@ -394,9 +403,24 @@ def _cross_checks(meta: LogMetadata, checks: dict[str, _TopicCheck],
                   unusable: set[str]) -> list[Finding]:
     out = []
     ranges = {topic: _range(c.times) for topic, c in checks.items()}
+    has_reference = {t for t in S.REFERENCE_TOPICS if ranges.get(t) is not None}
+    if not has_reference and not unusable & set(S.REFERENCE_TOPICS):
+        out.append(Finding("fatal", S.TOPIC_REFERENCE, "", None,
+                           f"{S.TOPIC_REFERENCE}: no reference to calibrate against: "
+                           f"{S.TOPIC_REFERENCE} ({S.TOPIC_TITLES[S.TOPIC_REFERENCE]}) and "
+                           f"{S.TOPIC_GNSS} ({S.TOPIC_TITLES[S.TOPIC_GNSS]}) are both missing "
+                           "or empty"))
+    elif has_reference == {S.TOPIC_GNSS}:
+        out.append(Finding("info", S.TOPIC_REFERENCE, "", None,
+                           f"{S.TOPIC_REFERENCE}: absent; the log is calibrated against "
+                           f"{S.TOPIC_GNSS} alone (GNSS position and velocity, no reference "
+                           "attitude)"))
     for topic in S.DATA_TOPICS:
         if ranges.get(topic) is None and topic not in unusable:
             title = S.TOPIC_TITLES[topic]
+            if topic in S.REFERENCE_TOPICS and not (
+                    topic == S.TOPIC_GNSS and S.TOPIC_REFERENCE in has_reference):
+                continue        # said above: what the log is calibrated against
             if topic in S.REQUIRED_TOPICS:
                 out.append(Finding("fatal", topic, "", None, f"{topic}: required channel "
                                    f"({title}) is missing or has no samples"))
@@ -412,7 +436,10 @@ def _cross_checks(meta: LogMetadata, checks: dict[str, _TopicCheck],
         span = f"{S.TOPIC_MEMS} {mems[0]:.3f}..{mems[1]:.3f} s, {topic} " \
                f"{other[0]:.3f}..{other[1]:.3f} s"
         if hi <= lo:
-            sev = "fatal" if topic == S.TOPIC_REFERENCE else "warning"
+            # the reference calibrated against (GNSS where there is no reference INS)
+            sev = ("fatal" if topic == S.TOPIC_REFERENCE or (
+                topic == S.TOPIC_GNSS and S.TOPIC_REFERENCE not in has_reference)
+                else "warning")
             out.append(Finding(sev, topic, "time_s", other[0],
                                f"{topic} time_s: no overlap with the MEMS samples ({span}); "
                                f"same time base? (metadata time_base={meta.time_base!r})"))

@@ -195,3 +195,27 @@ def gauss_markov_sequence(phi, q_std, x0, w):  # pragma: no cover - compiled
             prev = phi[j] * prev + q_std[j] * w[k, j]
             x[k, j] = prev
     return x
+
+
+@njit(cache=True)
+def body_frame_integrals(dth, dv):  # pragma: no cover - compiled
+    """Attitude of body(k) relative to body(0) by chaining the rotation vectors dth (N, 3)
+    (q[0] identity; no coning term: a starting point, not a navigation), and the running
+    sum of the velocity increments dv (N, 3) resolved in body(0) axes."""
+    n = dth.shape[0]
+    q = np.empty((n, 4))
+    f0 = np.empty((n, 3))
+    q[0, 0], q[0, 1], q[0, 2], q[0, 3] = 1.0, 0.0, 0.0, 0.0
+    dq = np.empty(4)
+    r = np.empty(3)
+    f0[0, 0], f0[0, 1], f0[0, 2] = dv[0, 0], dv[0, 1], dv[0, 2]
+    for k in range(1, n):
+        _qrotvec(dth[k, 0], dth[k, 1], dth[k, 2], dq)
+        _qmul(q[k - 1], dq, q[k])
+        s = math.sqrt(q[k, 0] ** 2 + q[k, 1] ** 2 + q[k, 2] ** 2 + q[k, 3] ** 2)
+        for i in range(4):
+            q[k, i] /= s
+        _rotate(q[k], dv[k, 0], dv[k, 1], dv[k, 2], r)
+        for i in range(3):
+            f0[k, i] = f0[k - 1, i] + r[i]
+    return q, f0

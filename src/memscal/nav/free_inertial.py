@@ -68,7 +68,14 @@ def free_inertial(log: CalibrationLog, coefficients: CoefficientSet | None = Non
     remain in the logged MEMS data) removed, the MEMS mounted as the coefficients' mounting
     says where they have one (else as the log declares); optional per-sample drift series
     (N, 3) over the whole MEMS log are removed too. MEMS times are put on the reference's
-    clock first (``CalibrationLog.on_reference_clock``)."""
+    clock first (``CalibrationLog.on_reference_clock``). Against GNSS alone
+    (memscal.gnss_reference) the start attitude is the in-motion alignment's (0.1-0.5 deg:
+    a heading error of 0.3 deg alone is 60 m of dS after 10 min at 20 m/s, so such a dS
+    bounds the coefficients' effect only loosely) and dS is against the antenna fixes."""
+    from memscal.gnss_reference import reference_kind, with_gnss_reference
+
+    if reference_kind(log) != "ins":
+        log = with_gnss_reference(log)
     log = log.on_reference_clock()
     mems, ref, meta = log.mems, log.reference, log.metadata
     if coefficients is not None and coefficients.mounting is not None:
@@ -96,6 +103,8 @@ def free_inertial(log: CalibrationLog, coefficients: CoefficientSet | None = Non
             None if gyro_drift_rad_s is None else np.asarray(gyro_drift_rad_s)[k0:k1],
             None if accel_drift_m_s2 is None else np.asarray(accel_drift_m_s2)[k0:k1])
     r = interpolate_reference(ref, sel.time_s)
+    if meta.extra.get("reference_kind") == "gnss":
+        r["quat_bn"][0] = _levelled(log, coefficients, t0, r, meta)
     q_mount = transform.euler_to_quat(*meta.mounting_rpy_rad)
     lever_n = transform.quat_rotate(r["quat_bn"], meta.lever_arm_m)          # (N, 3) NED
     lat, lon, h = transform.ned_offset_to_geodetic(r["lat_rad"], r["lon_rad"], r["height_m"],
@@ -113,6 +122,44 @@ def free_inertial(log: CalibrationLog, coefficients: CoefficientSet | None = Non
                                                                        meta.lever_arm_m))
     ds = metrics.circular_error_m(lat_r, lon_r, r["lat_rad"], r["lon_rad"], r["height_m"])
     return FreeInertialResult(float(sel.time_s[0]), sel.time_s, ds, sol)
+
+
+#: Standstill used to level the start attitude against GNSS alone, s (its last part).
+LEVEL_SPAN_S = 30.0
+
+
+def _levelled(log: CalibrationLog, coefficients: CoefficientSet | None, t0: float, r: dict,
+              meta) -> np.ndarray:
+    """The start attitude (vehicle body-to-NED quaternion) against GNSS alone: the stand-in
+    (in-motion alignment) turned by the smallest rotation that levels it with the mean
+    specific force, coefficients removed, over the standstill that ends at t0 (the
+    calibrated accelerometers then set the tilt to their residual bias, 0.1 mg ~ 0.006 deg,
+    instead of the alignment's 0.1-0.5 deg); the stand-in where t0 is not at rest."""
+    from memscal.nav.gnss_alignment import rest_spans, rest_speed_m_s
+
+    speed = rest_speed_m_s(log.gnss) if log.gnss is not None else None
+    spans = [s for s in rest_spans(log.reference.time_s, log.reference.vel_ned_m_s,
+                                   **({} if speed is None else {"speed_m_s": speed}))
+             if s[0] < t0 <= s[1] + 1.0]
+    q0 = r["quat_bn"][0]
+    if not spans:
+        return q0
+    a, b = max(spans[0][0], t0 - LEVEL_SPAN_S), min(spans[0][1], t0)
+    k = np.flatnonzero((log.mems.time_s > a) & (log.mems.time_s <= b))
+    if k.size < 10:
+        return q0
+    rest = log.mems.slice(int(k[0]), int(k[-1]) + 1)
+    if coefficients is not None:
+        rest = error_model.correct_increments(rest, coefficients, 1.0 / meta.mems_rate_hz)
+    f_b = rest.dvel_m_s.sum(axis=0) / float(rest.time_s[-1] - rest.time_s[0])
+    c_bn = transform.quat_to_dcm(q0) @ transform.euler_to_dcm(*meta.mounting_rpy_rad)
+    u = c_bn @ f_b
+    u /= np.linalg.norm(u)
+    down = np.array([0.0, 0.0, -1.0])                 # specific force at rest points up
+    axis = np.cross(u, down)
+    angle = np.arctan2(np.linalg.norm(axis), float(u @ down))
+    turn = transform.quat_from_rotvec(axis / max(np.linalg.norm(axis), 1e-300) * angle)
+    return transform.quat_normalize(transform.quat_mult(turn, q0))
 
 
 def _sensor_velocity(sel, r: dict, meta, nominal_dt: float) -> np.ndarray:

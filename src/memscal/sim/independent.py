@@ -181,6 +181,10 @@ class IndependentConfig:
     reference_phase_s: float = 0.0
     reference_imu: StreamTiming | None = field(default_factory=lambda: StreamTiming(100.0))
     gnss_rate_hz: float = 5.0
+    #: the receiver's white errors (N, E, D m; m/s) instead of the reference profile's
+    #: (single point, 1-2 m): an RTK fix is ~0.02 m
+    gnss_pos_sigma_m: tuple[float, float, float] | None = None
+    gnss_vel_sigma_m_s: float | None = None
     mounting_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
     declared_mounting_rpy_deg: tuple[float, float, float] | None = None
     lever_arm_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -384,15 +388,17 @@ def simulate_independent(cfg: IndependentConfig,
     gt = np.arange(1, int(end * cfg.gnss_rate_hz) + 1) / cfg.gnss_rate_hz
     gtraj, _ = imu.true_trajectory(kin, np.concatenate([[0.0], gt]), np.deg2rad(cfg.lat0_deg),
                                    np.deg2rad(cfg.lon0_deg), cfg.height0_m)
-    gsig = np.asarray(rp.gnss_pos_sigma_m)
+    gsig = np.asarray(rp.gnss_pos_sigma_m if cfg.gnss_pos_sigma_m is None
+                      else cfg.gnss_pos_sigma_m)
+    gvel = rp.gnss_vel_sigma_m_s if cfg.gnss_vel_sigma_m_s is None else cfg.gnss_vel_sigma_m_s
     glat, glon, ghgt = transform.ned_offset_to_geodetic(
         gtraj.lat_rad[1:], gtraj.lon_rad[1:], gtraj.height_m[1:],
         gsig * rng_gnss.standard_normal((gt.size, 3)))
     gk = _outside(gt, cfg.reference_outages)
     gnss = GnssFixes(gt[gk], glat[gk], glon[gk], ghgt[gk], np.tile(gsig, (int(gk.sum()), 1)),
-                     (gtraj.vel_ned_m_s[1:] + rp.gnss_vel_sigma_m_s
+                     (gtraj.vel_ned_m_s[1:] + gvel
                       * rng_gnss.standard_normal((gt.size, 3)))[gk],
-                     np.full((int(gk.sum()), 3), rp.gnss_vel_sigma_m_s))
+                     np.full((int(gk.sum()), 3), gvel))
     timings["reference"] = _time.perf_counter() - t0
 
     factory = None
