@@ -15,7 +15,9 @@ coefficient group says what the INS adds.
 Per row: the smallest within-3-sigma count over the seeds (of 24), all within 3 sigma, the
 mean NEES with its 99 % band for the number of seeds, the verdicts, the free-inertial dS
 (against the reference INS, from the end of the standstill, to the end of the drive) with
-the GNSS-only coefficients over that with the INS ones (median and worst over the seeds),
+the GNSS-only coefficients over that with the INS ones (the ratio of the mean dS over the
+seeds, then the median and worst per-seed ratio: one seed's dS is mostly the residual
+noise and drift, so a single ratio scatters from 0.3 to 4),
 and the median sigma ratio per group. One JSON line per drive, then the table.
 """
 
@@ -97,8 +99,8 @@ def main(argv: list[str] | None = None) -> int:
             print(json.dumps(out), flush=True)
     print(f"\n{len(cases)} drives in {time.perf_counter() - t0:.0f} s")
     print(f"{'row':16s} {'min in 3s':>9s} {'all in 3s':>9s} {'mean NEES':>9s} {'99% band':>13s}"
-          f"  verdicts  dS GNSS/INS coeffs (median, max)  sigma ratio GNSS/INS (median per "
-          "group)")
+          f"  verdicts  dS GNSS/INS: of the means; median, max  sigma ratio GNSS/INS (median "
+          "per group)")
     for row in args.rows:
         ls = [x for x in lines if x["row"] == row]
         lo, hi = chi2_band(24, len(ls), 0.99)
@@ -107,9 +109,10 @@ def main(argv: list[str] | None = None) -> int:
         ratios = ", ".join(
             f"{g} {np.median([np.median(list(x['sigma_ratio'].values())[sl]) for x in ls]):.1f}"
             for g, sl in GROUPS.items()) if all("sigma_ratio" in x for x in ls) else "-"
-        dsr = [x["final_ds_m"]["gnss"] / x["final_ds_m"]["ins"] for x in ls
-               if "final_ds_m" in x]
-        dss = f"{np.median(dsr):.2f}, {np.max(dsr):.2f}" if dsr else "-"
+        ds = [x["final_ds_m"] for x in ls if "final_ds_m" in x]
+        dsr = [d["gnss"] / d["ins"] for d in ds]
+        dss = (f"{np.mean([d['gnss'] for d in ds]) / np.mean([d['ins'] for d in ds]):.2f}; "
+               f"{np.median(dsr):.2f}, {np.max(dsr):.2f}") if ds else "-"
         print(f"{row:16s} {min(x['within_3_sigma'] for x in ls):9d} {100 * frac:8.1f}% "
               f"{np.mean([x['nees'] for x in ls]):9.1f} [{lo:5.1f},{hi:5.1f}]  {verdicts:8s}  "
               f"{dss:>30s}  {ratios}")

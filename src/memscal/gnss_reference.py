@@ -30,7 +30,8 @@ from memscal.nav import gnss_alignment, transform
 
 #: Receiver sigmas where the file gives none: single-point position (N, E, D m) and Doppler
 #: velocity (m/s); RTK fixes carry their own.
-GNSS_POS_SIGMA_M = (1.5, 1.5, 3.0)
+GNSS_POS_SIGMA_M = (gnss_alignment.DEFAULT_POS_SIGMA_M, gnss_alignment.DEFAULT_POS_SIGMA_M,
+                    2.0 * gnss_alignment.DEFAULT_POS_SIGMA_M)
 GNSS_VEL_SIGMA_M_S = (0.05, 0.05, 0.1)
 #: A tau of 1 ms: consecutive fixes (>= 0.05 s apart) are uncorrelated (phi = e^-50).
 WHITE_TAU_S = 1e-3

@@ -303,7 +303,9 @@ def _diagnostics(smoother, m: dict, c: np.ndarray, prior_mean: np.ndarray,
     # rotations (memscal.gnss_reference): no independent axis map to compare with
     axes = None if smoother.meta.extra.get("reference_kind") == "gnss" else \
         diagnose.axis_mapping((cs[rel[1:]] - cs[rel[:-1]])[both], theta_ref[both])
-    lever = lever_arm_fit(smoother.meta, m)
+    # the lever-arm pattern lives in the reference velocities: none where they are not
+    # observations (GNSS fixes without velocities: the stand-in differences positions)
+    lever = lever_arm_fit(smoother.meta, m) if smoother.cfg.use_velocity else None
     xc = None
     rimu = smoother._rimu.get()
     if not smoother.cfg.estimate_time_offset and rimu is not None:

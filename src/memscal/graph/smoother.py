@@ -1016,7 +1016,8 @@ class Smoother:
         declared = np.asarray(self.meta.lever_arm_m, float).copy()
         rounds, cov = [], None
         for i in range(LEVER_ARM_ROUNDS + 1):
-            fit = lever_arm_fit(self.meta, m)
+            # the fit is to the reference velocities: none without them
+            fit = lever_arm_fit(self.meta, m) if self.cfg.use_velocity else None
             if fit is None:
                 break
             dl = np.asarray(fit["error_reference_axes_m"])
@@ -1039,7 +1040,9 @@ class Smoother:
                           "note": "reference body axes, MEMS sensor relative to the reference "
                                   "point; sigma from the last fit (conditional on the "
                                   "calibration)" if cov is not None else
-                                  "the drive does not turn enough for a fit: the declared arm"}
+                                  "the drive does not turn enough for a fit: the declared arm"
+                                  if self.cfg.use_velocity else "no reference velocities to "
+                                  "fit it to: the declared arm"}
         return solved
 
     def _relinearize(self, est, lin: _Lin, c_lin: np.ndarray, sigma: np.ndarray,

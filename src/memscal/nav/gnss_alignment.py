@@ -2,9 +2,9 @@
 no assumption on how the unit is mounted (tens of degrees, upside down).
 
 In-motion alignment by vector matching over windows (optimization-based alignment, Wu and
-Pan 2013, IEEE TAES 49(4)): within a window starting at t0 the gyros (less their bias from a
-standstill) give the rotation R(t) from body(t) to body(t0); the velocity change over
-[t0, t] then satisfies, in NED,
+Pan 2013, IEEE TAES 49(4)): within a window starting at t0 the gyros (less their bias, from
+a standstill or else fitted to the motion) give the rotation R(t) from body(t) to body(t0);
+the velocity change over [t0, t] then satisfies, in NED,
 
     v(t) - v(t0) - g (t - t0) = C_nb0  sum R f dt      (f: specific force, FRD body)
 
@@ -42,7 +42,7 @@ MIN_REST_S = 10.0
 class Alignment:
     """MEMS body(FRD)-to-NED attitude at ``time_s`` (the GNSS epochs), ``quat_bn`` (N, 4);
     ``aligned`` (N,) whether the epoch's window determined its own heading;
-    ``gyro_bias_rad_s`` the standstill bias removed (zeros without a standstill);
+    ``gyro_bias_rad_s`` the bias removed (a standstill's, else the motion's, else zeros);
     ``windows``/``aligned_windows`` counts; ``rest`` the standstill spans used, s."""
 
     time_s: np.ndarray
@@ -57,6 +57,13 @@ class Alignment:
 #: Velocity noise aimed at where it comes from differenced positions, m/s.
 DIFFERENCED_VELOCITY_SIGMA_M_S = 0.1
 MAX_DIFFERENCE_HALF_SPAN_S = 10.0
+#: Horizontal position sigma taken where the fixes report none (single point), m.
+DEFAULT_POS_SIGMA_M = 1.5
+
+
+def _horizontal_sigma_m(gnss: GnssFixes) -> float:
+    return (float(np.median(gnss.pos_sigma_m[:, :2])) if gnss.pos_sigma_m is not None
+            else DEFAULT_POS_SIGMA_M)
 
 
 def difference_half_span_s(gnss: GnssFixes) -> float:
@@ -67,9 +74,7 @@ def difference_half_span_s(gnss: GnssFixes) -> float:
     if gnss.vel_ned_m_s is not None and np.all(np.isfinite(gnss.vel_ned_m_s)):
         return 0.0
     dt = float(np.median(np.diff(gnss.time_s)))
-    sig = (float(np.median(gnss.pos_sigma_m[:, :2])) if gnss.pos_sigma_m is not None
-           else 1.5)
-    want = np.sqrt(2.0) * sig / (2.0 * DIFFERENCED_VELOCITY_SIGMA_M_S)
+    want = np.sqrt(2.0) * _horizontal_sigma_m(gnss) / (2.0 * DIFFERENCED_VELOCITY_SIGMA_M_S)
     return float(np.clip(want, dt, MAX_DIFFERENCE_HALF_SPAN_S))
 
 
@@ -108,9 +113,7 @@ def rest_speed_m_s(gnss: GnssFixes) -> float:
     velocity noise where that is larger (velocities differenced from single-point fixes)."""
     half = difference_half_span_s(gnss)
     if half > 0.0:
-        sig = (float(np.median(gnss.pos_sigma_m[:, :2])) if gnss.pos_sigma_m is not None
-               else 1.5)
-        noise = np.sqrt(2.0) * sig / (2.0 * half)
+        noise = np.sqrt(2.0) * _horizontal_sigma_m(gnss) / (2.0 * half)
     else:
         noise = (float(np.median(gnss.vel_sigma_m_s[:, :2])) if gnss.vel_sigma_m_s is not None
                  else 0.05)
