@@ -1107,11 +1107,17 @@ class Smoother:
         converged = True
         self.drift_rounds: list[dict] = []
         drift_assumed = self._drift_model()
+        self.lever_arm = None
         before = None
         for rnd in range(rounds + 1):
             est, cov_of, graph, kinds, m, lin, c_lin = self._relinearize(
                 est, lin, c_lin, sigma, history, rnd)
             if rnd == 0:
+                # the geometry first (a wrong arm looks like outliers and a wrong error
+                # model), then the outliers, then the error model
+                if "lever-arm" in (self.cfg.estimate_groups or ()):
+                    est, cov_of, graph, kinds, m, lin, c_lin = self._estimate_lever_arm(
+                        (est, cov_of, graph, kinds, m, lin, c_lin), sigma, history, 0)
                 est, cov_of, graph, kinds, m, lin, c_lin = self._reject_outliers(
                     (est, cov_of, graph, kinds, m, lin, c_lin), sigma, history)
             if rnd == 0 and adapt:
@@ -1151,10 +1157,6 @@ class Smoother:
                 moved = max(moved, self._adapt_noise(graph, est, kinds, m, draws, rnd, how))
             if moved < reference_fit.ADAPT_TOLERANCE:
                 break
-        self.lever_arm = None
-        if "lever-arm" in (self.cfg.estimate_groups or ()):
-            est, cov_of, graph, kinds, m, lin, c_lin = self._estimate_lever_arm(
-                (est, cov_of, graph, kinds, m, lin, c_lin), sigma, history, rounds + 1)
         self.auto_held: list[dict] = []
         self.sigma_before_holding = None
         if self.cfg.auto_hold:
