@@ -131,6 +131,26 @@ def assess(families: dict[str, dict], gating: dict[str, dict] | None = None,
                            "below 1). fail: the sigmas are not to be trusted."}
 
 
+#: A result that leaves more than this fraction of its estimated coefficients at the prior
+#: (posterior/prior sigma > POORLY_DETERMINED_RATIO) fails: the log is no calibration.
+#: Measured with the gkv10-bench prior: 30 s of driving left 19 of 24 there, 60 s 9, 120 s
+#: 10, 600 s 4.
+UNDETERMINED_FAIL_FRACTION = 0.75
+POORLY_DETERMINED_RATIO = 0.5
+
+
+def too_little_determined(ratio: dict[str, float]) -> tuple[str, str] | None:
+    """The "fail" cause of a result whose estimated coefficients (name -> posterior/prior
+    sigma) are mostly the prior; None otherwise. Both estimators apply it."""
+    weak = [n for n, r in ratio.items() if r > POORLY_DETERMINED_RATIO]
+    if ratio and len(weak) > UNDETERMINED_FAIL_FRACTION * len(ratio):
+        return ("fail", f"too little determined: the log determines {len(ratio) - len(weak)} "
+                f"of the {len(ratio)} estimated coefficients (posterior/prior sigma <= "
+                f"{POORLY_DETERMINED_RATIO:g}; the rest is the prior): too short or too still "
+                "for a calibration, its result must not replace a unit's coefficients")
+    return None
+
+
 def clock_warnings(clocks: dict[str, dict]) -> list[str]:
     """Warnings of the stream clocks (memscal.io.timing reports): stamps that jitter by more
     than 10 us and could not be regularized."""

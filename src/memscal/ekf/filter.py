@@ -52,7 +52,7 @@ from memscal.nav.epochs import outages, select_epochs
 from memscal.nav.error_model import correct
 from memscal.nav.interpolate import interpolate_reference
 from memscal.noise.auto import fill_missing_noise, identify_noise, needs_noise
-from memscal.quality import assess, clock_warnings
+from memscal.quality import assess, clock_warnings, too_little_determined
 from memscal.units import DEG_H, DEG_SQRT_H, M_S_SQRT_H, MG
 
 from . import model as M
@@ -898,10 +898,13 @@ def _filter_pass(log: CalibrationLog, cfg: EkfConfig, factory: CoefficientSet | 
                     "offset_s", log.metadata.mems_time_offset_s) or 0.0),
             "meaning": "t_mems + declared + estimated = t_reference for the same motion"},
     }
+    little = too_little_determined(dict(zip(
+        M.CAL_COEFFICIENT_NAMES, (sig / np.maximum(prior.sigma, 1e-300)).tolist(),
+        strict=True)))
     report["quality"] = assess(
         {k: {"chi2": stats[k]["nis_sum"], "dim": stats[k]["accepted"]} for k in OBS_TYPES
          if use[k]}, {k: gating[k] for k in OBS_TYPES if use[k]},
-        report["timing"]["warnings"])
+        report["timing"]["warnings"], causes=[little] if little else None)
     coeffs = CoefficientSet(
         gyro=SensorCoefficients(bias=bg, matrix=kg, bias_sigma=sig[0:3],
                                 matrix_sigma=sig[3:12].reshape(3, 3),

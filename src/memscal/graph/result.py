@@ -18,7 +18,7 @@ from memscal.graph import factors as fx
 from memscal.graph import groups
 from memscal.identification import identify_gauss_markov
 from memscal.nav import transform
-from memscal.quality import assess, clock_warnings
+from memscal.quality import assess, clock_warnings, too_little_determined
 
 
 @dataclass
@@ -325,18 +325,12 @@ def _diagnostics(smoother, m: dict, c: np.ndarray, prior_mean: np.ndarray,
                 list(fx.CAL_NAMES))}
 
 
-#: A result that leaves more than this fraction of its estimated coefficients at the prior
-#: (posterior/prior sigma > 0.5) fails: the log is no calibration. Measured with the
-#: gkv10-bench prior: 30 s of driving left 19 of 24 there, 60 s 9, 120 s 10, 600 s 4.
-UNDETERMINED_FAIL_FRACTION = 0.75
-
-
 def _causes(report: dict) -> list[tuple[str, str]]:
     """The likely causes the diagnostics point to, most specific first: a time offset held
     at a wrong value (found by correlating rate magnitudes, which no mounting changes; a lag
     distorts the axis map and mimics a lever arm), the axis mapping, the lever arm, a log
-    that determines too little (UNDETERMINED_FAIL_FRACTION), then a prior conflict where
-    nothing structural was found."""
+    that determines too little (memscal.quality.too_little_determined), then a prior
+    conflict where nothing structural was found."""
     d, out = report["diagnostics"], []
     xc = d.get("time_offset_by_correlation")
     offset_wrong = xc is not None and abs(xc["offset_s"]) > 1e-3
@@ -362,14 +356,11 @@ def _causes(report: dict) -> list[tuple[str, str]]:
                     f"m (reference body axes, |dl| = {la['norm_m']:.2f} m) from the declared "
                     "one; fix it in the log or estimate it (calibrate --estimate all)"))
     held = set(report["estimated"]["held_at_prior"])
-    estimated = [n for n in fx.CAL_NAMES if n not in held]
-    weak = [n for n in report["observability"]["poorly_determined"] if n not in held]
-    if estimated and len(weak) > UNDETERMINED_FAIL_FRACTION * len(estimated):
-        out.append(("fail", f"too little determined: the log determines "
-                    f"{len(estimated) - len(weak)} of the {len(estimated)} estimated "
-                    "coefficients (posterior/prior sigma <= 0.5; the rest is the prior): "
-                    "too short or too still for a calibration, its result must not replace "
-                    "a unit's coefficients"))
+    little = too_little_determined(
+        {n: r for n, r in report["observability"]["posterior_over_prior_sigma"].items()
+         if n not in held})
+    if little is not None:
+        out.append(little)
     pc = d["prior_conflicts"]
     if pc and not out:
         names = ", ".join(f"{p['name']} ({p['prior_sigmas']:+.0f} sigma)" for p in pc[:4])
