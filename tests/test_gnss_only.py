@@ -136,6 +136,10 @@ def test_nothing_to_calibrate_against_is_a_clear_error(tmp_path, capsys):
     assert reference_kind(bare) == "none"
     with pytest.raises(MemscalError, match="neither /reference/nav with attitude nor /gnss/fix"):
         with_gnss_reference(bare)
+    elsewhere = replace(sim.log, reference=None, reference_imu=None,
+                        gnss=replace(sim.log.gnss, time_s=sim.log.gnss.time_s + 1e6))
+    with pytest.raises(MemscalError, match="0 GNSS fixes inside the MEMS data"):
+        with_gnss_reference(elsewhere)
     path = tmp_path / "bare.mcap"
     write_log(path, bare)
     assert main(["inspect", str(path)]) == 2

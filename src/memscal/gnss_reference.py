@@ -83,15 +83,16 @@ def with_gnss_reference(log: CalibrationLog, estimate_offset: bool = True) -> Ca
     coarse, coarse_sigma, applied = None, None, False
     c_mount = transform.euler_to_dcm(*meta.mounting_rpy_rad)       # MEMS -> vehicle
     arm_b = -(c_mount.T @ meta.lever_arm_m)          # the antenna from the MEMS, MEMS axes
-    if estimate_offset:
-        mems = ImuSamples(log.mems.time_s + offset, log.mems.dtheta_rad, log.mems.dvel_m_s)
-        found = gnss_alignment.estimate_time_offset(mems, gnss, arm_b)
-        if found is not None:
-            coarse, coarse_sigma = found
-            applied = coarse_sigma <= COARSE_MAX_SIGMA_S
-            offset += coarse if applied else 0.0
-    mems = ImuSamples(log.mems.time_s + offset, log.mems.dtheta_rad, log.mems.dvel_m_s)
     try:
+        if estimate_offset:
+            mems = ImuSamples(log.mems.time_s + offset, log.mems.dtheta_rad,
+                              log.mems.dvel_m_s)
+            found = gnss_alignment.estimate_time_offset(mems, gnss, arm_b)
+            if found is not None:
+                coarse, coarse_sigma = found
+                applied = coarse_sigma <= COARSE_MAX_SIGMA_S
+                offset += coarse if applied else 0.0
+        mems = ImuSamples(log.mems.time_s + offset, log.mems.dtheta_rad, log.mems.dvel_m_s)
         al = gnss_alignment.align(mems, gnss, arm_b)
     except ValueError as exc:
         raise MemscalError(f"GNSS-only calibration: {exc}") from None

@@ -274,6 +274,10 @@ def _prepared(mems: ImuSamples, gnss: GnssFixes, arm_b):
     t_m = mems.time_s
     inside = (gnss.time_s >= t_m[0]) & (gnss.time_s <= t_m[-1])
     tg, vg = gnss.time_s[inside], vel[inside]
+    if tg.size < 3:
+        raise ValueError(f"{tg.size} GNSS fixes inside the MEMS data ({t_m[0]:.3f} .. "
+                         f"{t_m[-1]:.3f} s; fixes {gnss.time_s[0]:.3f} .. "
+                         f"{gnss.time_s[-1]:.3f} s): same time base?")
     lat = gnss.lat_rad[inside]
     g_n = earth.gravity_ned(lat, gnss.height_m[inside])
     half = difference_half_span_s(gnss)
