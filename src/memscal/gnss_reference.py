@@ -113,7 +113,8 @@ def with_gnss_reference(log: CalibrationLog, estimate_offset: bool = True) -> Ca
     extra["gnss_alignment"] = {
         "windows": al.windows, "aligned_windows": al.aligned_windows,
         "rest_spans_s": al.rest, "gyro_bias_rad_s": al.gyro_bias_rad_s.tolist(),
-        "receiver_velocity": gnss.vel_ned_m_s is not None,
+        # the same test that chose the velocities above (a NaN in them: differenced)
+        "receiver_velocity": gnss_alignment.difference_half_span_s(gnss) == 0.0,
         "time_offset_declared_by_log_s": declared, "time_offset_coarse_s": coarse,
         "time_offset_coarse_sigma_s": coarse_sigma, "time_offset_coarse_applied": applied}
     return replace(log, metadata=replace(meta, extra=extra, reference_rate_hz=meta.gnss_rate_hz,

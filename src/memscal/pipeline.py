@@ -105,8 +105,12 @@ def run_pipeline(session, segments, log: CalibrationLog, bench_method: str = "fi
     import time
 
     from memscal.bench import add_repeatability, calibrate_bench
+    from memscal.gnss_reference import reference_kind, with_gnss_reference
     from memscal.graph import SmootherConfig, calibrate
 
+    if reference_kind(log) != "ins":
+        # one alignment and time-offset search for the calibration and all four runs
+        log = with_gnss_reference(log)
     report = progress or (lambda phase, frac: None)
     if log.metadata.factory_coefficients is not None:
         raise MemscalError("drive log: its metadata says the unit already applied factory "

@@ -36,9 +36,12 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    from memscal.gnss_reference import reference_kind, with_gnss_reference
     from memscal.io.reader import read_log
 
     log = read_log(args.log)
+    if reference_kind(log) != "ins":
+        log = with_gnss_reference(log)        # aligned once for every run below
     runs = [("as logged", None)] + [(Path(c).name, load_coefficients(c))
                                     for c in args.coefficients]
     results = []

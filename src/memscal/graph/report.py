@@ -86,6 +86,10 @@ def plot_calibration(result, log: CalibrationLog, out: str | os.PathLike,
     if truth is not None:
         runs.append(("truth (systematic)", truth))
     summary = {}
+    from memscal.gnss_reference import reference_kind, with_gnss_reference
+
+    if reference_kind(log) != "ins":
+        log = with_gnss_reference(log)        # aligned once for every run
     for label, coeffs in runs:
         fi = free_inertial(log, coeffs)
         step = max(1, fi.time_s.size // 3000)
