@@ -63,7 +63,8 @@ def reference_kind(log: CalibrationLog) -> str:
     return "none"
 
 
-def with_gnss_reference(log: CalibrationLog, estimate_offset: bool = True) -> CalibrationLog:
+def with_gnss_reference(log: CalibrationLog, estimate_offset: bool = True,
+                        vehicle: str | None = None) -> CalibrationLog:
     """The log with its GNSS fixes as the reference (see the module docstring); a log whose
     reference has an attitude is returned as it is. MemscalError if it has neither, or if
     the drive never accelerates enough to find the heading. ``estimate_offset``: the MEMS-
@@ -94,6 +95,14 @@ def with_gnss_reference(log: CalibrationLog, estimate_offset: bool = True) -> Ca
                 offset += coarse if applied else 0.0
         mems = ImuSamples(log.mems.time_s + offset, log.mems.dtheta_rad, log.mems.dvel_m_s)
         al = gnss_alignment.align(mems, gnss, arm_b)
+        vm = None
+        if vehicle is not None:
+            vm, c_new = _vehicle_mounting(al, gnss, meta)
+            if vm is not None and vm["change_from_declared_deg"] > 1.0 and np.any(arm_b):
+                arm_b = -(c_new.T @ meta.lever_arm_m)
+                al = gnss_alignment.align(mems, gnss, arm_b)
+            if vm is not None:
+                c_mount = c_new
     except ValueError as exc:
         raise MemscalError(f"GNSS-only calibration: {exc}") from None
     keep = np.isin(gnss.time_s, al.time_s)
@@ -116,11 +125,31 @@ def with_gnss_reference(log: CalibrationLog, estimate_offset: bool = True) -> Ca
         # the same test that chose the velocities above (a NaN in them: differenced)
         "receiver_velocity": gnss_alignment.difference_half_span_s(gnss) == 0.0,
         "time_offset_declared_by_log_s": declared, "time_offset_coarse_s": coarse,
-        "time_offset_coarse_sigma_s": coarse_sigma, "time_offset_coarse_applied": applied}
+        "time_offset_coarse_sigma_s": coarse_sigma, "time_offset_coarse_applied": applied,
+        "vehicle": vehicle, "vehicle_mounting": vm}
+    mount = meta.mounting_rpy_rad if vm is None else np.asarray(vm["rpy_rad"])
     return replace(log, metadata=replace(meta, extra=extra, reference_rate_hz=meta.gnss_rate_hz,
                                          mems_time_offset_s=offset if estimate_offset
-                                         else declared),
+                                         else declared, mounting_rpy_rad=mount),
                    reference=reference, reference_imu=None)
+
+
+def _vehicle_mounting(al, gnss, meta) -> tuple[dict | None, np.ndarray | None]:
+    """The coarse MEMS-to-vehicle mounting (memscal.vehicle) as the report keeps it (JSON:
+    lists), and its DCM; (None, None) where the drive is too slow for it."""
+    from memscal import mounting as mt
+    from memscal.vehicle import coarse_vehicle_mounting
+
+    vel = gnss_alignment.gnss_velocity_ned(gnss)[np.isin(gnss.time_s, al.time_s)]
+    got = coarse_vehicle_mounting(al.quat_bn, vel, al.aligned)
+    if got is None:
+        return None, None
+    c_dec = transform.euler_to_dcm(*meta.mounting_rpy_rad)
+    return ({"rpy_rad": got["rpy_rad"].tolist(), "epochs": got["epochs"],
+             "scatter_deg": got["scatter_deg"],
+             "declared_rpy_rad": np.asarray(meta.mounting_rpy_rad, float).tolist(),
+             "change_from_declared_deg": float(np.degrees(np.linalg.norm(
+                 mt.rotation_error(c_dec, got["c_mount"]))))}, got["c_mount"])
 
 
 def gnss_config(cfg, log: CalibrationLog):
@@ -140,4 +169,21 @@ def gnss_config(cfg, log: CalibrationLog):
               "time_offset_sigma_s": offset_sigma}
     if hasattr(cfg, "use_theta"):
         return replace(cfg, use_theta=False, use_va=False, **common)
+    if getattr(cfg, "vehicle", None) is not None:
+        common.update(_vehicle_fields(cfg, log))
     return replace(cfg, use_attitude=False, **common)
+
+
+def _vehicle_fields(cfg, log: CalibrationLog) -> dict:
+    """A car's smoother settings (memscal.vehicle): the mounting estimated about the coarse
+    one, the stops used (standing where the GNSS speed stays below four times its noise)."""
+    from memscal.graph.groups import DEFAULT_GROUPS
+
+    groups = tuple(cfg.estimate_groups or DEFAULT_GROUPS)
+    if "mounting" not in groups:
+        groups += ("mounting",)
+    noise = gnss_alignment.DIFFERENCED_VELOCITY_SIGMA_M_S
+    if log.metadata.extra.get("gnss_alignment", {}).get("receiver_velocity"):
+        noise = float(np.median(log.reference.vel_sigma_m_s[:, :2]))
+    return {"estimate_groups": groups, "use_standstill": True,
+            "standstill_speed_m_s": max(cfg.standstill_speed_m_s, 4.0 * noise)}

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import math
 
+from memscal.cli.input_options import vec3
 from memscal.errors import MemscalError
 from memscal.progress import Progress
 
@@ -41,15 +42,6 @@ Exit status 0: usable log; 1: written, with validation errors; 2: bad input or f
 """
 
 
-def _vec3(text: str) -> tuple[float, float, float]:
-    try:
-        parts = [float(x) for x in text.split(",")]
-    except ValueError:
-        parts = []
-    if len(parts) != 3:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected three comma-separated numbers")
-    return parts[0], parts[1], parts[2]
-
 
 def add_metadata_options(p: argparse.ArgumentParser) -> None:
     """The unit/set-up metadata options of import and record."""
@@ -62,9 +54,9 @@ def add_metadata_options(p: argparse.ArgumentParser) -> None:
                    help="nominal reference solution rate")
     g.add_argument("--reference-imu-rate-hz", type=float, metavar="HZ",
                    help="nominal reference IMU rate")
-    g.add_argument("--lever-arm-m", type=_vec3, default=(0.0, 0.0, 0.0), metavar="X,Y,Z",
+    g.add_argument("--lever-arm-m", type=vec3, default=(0.0, 0.0, 0.0), metavar="X,Y,Z",
                    help="MEMS origin relative to the reference INS, reference body axes FRD, m")
-    g.add_argument("--mounting-rpy-deg", type=_vec3, default=(0.0, 0.0, 0.0), metavar="R,P,Y",
+    g.add_argument("--mounting-rpy-deg", type=vec3, default=(0.0, 0.0, 0.0), metavar="R,P,Y",
                    help="roll, pitch, yaw of the MEMS axes relative to the reference body, deg")
     g.add_argument("--stationary-end-s", type=float, metavar="S",
                    help="end of the initial stationary part, s on the log's time base")

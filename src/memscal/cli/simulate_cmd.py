@@ -5,16 +5,10 @@ from __future__ import annotations
 import argparse
 import json
 
+from memscal.cli.input_options import vec3
 from memscal.coefficients import save_coefficients
 from memscal.progress import Progress
 from memscal.sim import profiles
-
-
-def _vec3(text: str) -> tuple[float, float, float]:
-    parts = [float(x) for x in text.split(",")]
-    if len(parts) != 3:
-        raise argparse.ArgumentTypeError("expected three comma-separated numbers, e.g. 0.5,0,-0.2")
-    return parts[0], parts[1], parts[2]
 
 
 def register(sub) -> None:
@@ -45,9 +39,9 @@ def register(sub) -> None:
                    help="reference solution and reference IMU rate, Hz; must divide --rate")
     p.add_argument("--gnss-rate", type=float, default=5.0, metavar="HZ",
                    help="GNSS fix rate, Hz (default 5); must divide --rate")
-    p.add_argument("--lever-arm", type=_vec3, default=(0.0, 0.0, 0.0), metavar="X,Y,Z",
+    p.add_argument("--lever-arm", type=vec3, default=(0.0, 0.0, 0.0), metavar="X,Y,Z",
                    help="MEMS position relative to the reference INS in its body axes FRD, m")
-    p.add_argument("--start", type=_vec3, default=(59.94, 30.31, 50.0), metavar="LAT,LON,H",
+    p.add_argument("--start", type=vec3, default=(59.94, 30.31, 50.0), metavar="LAT,LON,H",
                    help="start latitude, longitude (deg) and ellipsoidal height (m)")
     p.add_argument("--serial", default="SIM-0001", help="unit serial number (default SIM-0001)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
@@ -70,17 +64,17 @@ def register(sub) -> None:
                      help="what the log declares as mems_time_offset_s: the true one, none, "
                           "or this value in s")
     ind.add_argument("--no-counter", action="store_true", help="no MEMS sample counter")
-    ind.add_argument("--mounting", type=_vec3, default=(0.0, 0.0, 0.0), metavar="R,P,Y",
+    ind.add_argument("--mounting", type=vec3, default=(0.0, 0.0, 0.0), metavar="R,P,Y",
                      help="true MEMS mounting roll, pitch, yaw to the reference body, deg")
-    ind.add_argument("--declared-mounting", type=_vec3, metavar="R,P,Y",
+    ind.add_argument("--declared-mounting", type=vec3, metavar="R,P,Y",
                      help="mounting the log declares, deg (default: the true one)")
-    ind.add_argument("--declared-lever-arm", type=_vec3, metavar="X,Y,Z",
+    ind.add_argument("--declared-lever-arm", type=vec3, metavar="X,Y,Z",
                      help="lever arm the log declares, m (default: the true one)")
     ind.add_argument("--no-reference-imu", action="store_true",
                      help="the log has no reference IMU stream")
     ind.add_argument("--reference-errors", choices=("gauss-markov", "white"),
                      default="gauss-markov", help="true reference error processes")
-    ind.add_argument("--reference-taus", type=_vec3, metavar="POS,VEL,ATT",
+    ind.add_argument("--reference-taus", type=vec3, metavar="POS,VEL,ATT",
                      help="Gauss-Markov correlation times of the reference errors, s "
                           "(default 300,60,300)")
     ind.add_argument("--reference-sigma-scale", type=float, default=1.0, metavar="X",

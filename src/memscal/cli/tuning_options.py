@@ -8,7 +8,9 @@ Public names: add_tuning_options, tuning_options.
 
 from __future__ import annotations
 
+from memscal.cli.input_options import vec3
 from memscal.graph.config import ADAPT_CHOICES
+from memscal.vehicle import VEHICLES
 
 
 def add_tuning_options(p) -> None:
@@ -27,6 +29,16 @@ def add_tuning_options(p) -> None:
                    help="fit the reference's error model (white and Gauss-Markov parts per "
                         "family) to the residuals and solve again: auto (default) when the "
                         "data contradict the assumed model, always, or never")
+    p.add_argument("--vehicle", choices=VEHICLES,
+                   help="the unit rides in a car: non-holonomic constraints (no lateral or "
+                        "vertical velocity at the no-slip point) at every keyframe; against "
+                        "GNSS alone also the stops (zero velocity) and the MEMS-to-vehicle "
+                        "mounting, found from the course over ground and estimated, reported "
+                        "as roll/pitch/yaw (docs/gnss.md)")
+    p.add_argument("--nhc-point-m", metavar="X,Y,Z", type=vec3,
+                   help="with --vehicle: the no-slip point (the rear axle's centre) relative "
+                        "to the reference point or GNSS antenna, vehicle axes FRD, m "
+                        "(default: at the reference point)")
 
 
 def tuning_options(args) -> dict:
@@ -41,4 +53,9 @@ def tuning_options(args) -> dict:
         opts["auto_hold"] = True
     if args.adapt_reference:
         opts["adapt_reference_errors"] = args.adapt_reference
+    if getattr(args, "vehicle", None):
+        opts["vehicle"] = args.vehicle
+    if getattr(args, "nhc_point_m", None):
+        opts["nhc_point_m"] = list(args.nhc_point_m)
     return opts
+

@@ -16,7 +16,8 @@ ADAPT_CHOICES = {"auto": "auto", "always": True, "never": False}
 
 def tuning_fields(options: dict) -> dict:
     """SmootherConfig fields of the self-tuning job options (estimate_groups: 'bias,scale',
-    auto_hold, adapt_reference_errors: auto | always | never); absent options are left out."""
+    auto_hold, adapt_reference_errors: auto | always | never, vehicle: car, nhc_point_m:
+    [x, y, z]); absent options are left out."""
     from memscal.graph.groups import parse_groups
 
     out = {}
@@ -26,6 +27,10 @@ def tuning_fields(options: dict) -> dict:
         out["auto_hold"] = bool(options["auto_hold"])
     if "adapt_reference_errors" in options:
         out["adapt_reference_errors"] = ADAPT_CHOICES[options["adapt_reference_errors"]]
+    if options.get("vehicle") is not None:
+        out["vehicle"] = str(options["vehicle"])
+    if options.get("nhc_point_m") is not None:
+        out["nhc_point_m"] = tuple(float(x) for x in options["nhc_point_m"])
     return out
 
 
@@ -153,6 +158,13 @@ class SmootherConfig:
     # memscal.graph.groups.CORRELATION_LIMIT (a car drive: accel bias against the gravity
     # column) and solve again
     auto_hold: bool = False
+    # the vehicle (memscal.vehicle): "car" adds non-holonomic constraints of white sigma
+    # nhc_sigma_m_s (lateral and vertical velocity of the no-slip point, which sits at
+    # nhc_point_m relative to the reference point or GNSS antenna, vehicle axes FRD, m; None:
+    # at it) and, against GNSS alone, the stops and the mounting estimated
+    vehicle: str | None = None
+    nhc_sigma_m_s: float = 0.1
+    nhc_point_m: tuple[float, float, float] | None = None
     extra: dict = field(default_factory=dict)
 
     def attitude_used(self, reference_imu_in_graph: bool) -> bool:

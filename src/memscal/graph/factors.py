@@ -26,7 +26,7 @@ Public names: X, V, B, C_KEY, RB_KEY, M_KEY, CAL_DIM, C_DIM, CAL_NAMES, C_NAMES,
 pseudo_samples, imu_factor, drift_factors, reference_imu_factor, whitening,
 reference_bias_prior, pose_prior, reference_pose_gm_factor, reference_velocity_gm_factor,
 velocity_prior, relative_pose_factor, velocity_change_factor, calibration_prior, linear, S,
-standstill_pose_factor, standstill_velocity_factor.
+standstill_pose_factor, standstill_velocity_factor, nonholonomic_factor.
 """
 
 from __future__ import annotations
@@ -437,3 +437,26 @@ def calibration_prior(mean, sigma, mount_sigma_rad: float = 0.0) -> list:
     j[:CAL_DIM] = rotation_columns()
     return [linear((C_KEY, np.eye(C_DIM)), (M_KEY, -j), rhs=mean, sigmas=sigma),
             linear((M_KEY, np.eye(3)), rhs=np.zeros(3), sigmas=np.full(3, mount_sigma_rad))]
+
+
+def nonholonomic_factor(k: int, xhat: gtsam.Pose3, vhat: np.ndarray, c_vm: np.ndarray,
+                        rate_m: np.ndarray, arm_m: np.ndarray, sigma_m_s: float):
+    """A car's non-holonomic constraint at keyframe k (memscal.vehicle): the lateral and
+    vertical velocity of its no-slip point in vehicle axes, ``P c_vm (R^T V(k) - rate_m x
+    arm_m)``, is zero up to white noise ``sigma_m_s``. c_vm (3, 3) MEMS -> vehicle; rate_m
+    the MEMS body rate relative to the Earth, rad/s, and arm_m the MEMS relative to the
+    no-slip point, m, both in MEMS axes. Linearized at (xhat, vhat) (the right
+    perturbation of the rotation: d(R^T v) = [R^T v x] dtheta + R^T dv), exactly linear in
+    V(k)."""
+    r = xhat.rotation().matrix()
+    u = r.T @ np.asarray(vhat, float)
+    p = c_vm[1:]                                    # rows y, z of vehicle axes
+    h = p @ (u - np.cross(rate_m, arm_m))
+    a_x = np.zeros((2, 6))
+    a_x[:, :3] = p @ skew(u)
+    lin = gtsam.Values()
+    lin.insert(X(k), xhat)
+    lin.insert(V(k), np.asarray(vhat, float))
+    jf = gtsam.JacobianFactor(X(k), a_x / sigma_m_s, V(k), p @ r.T / sigma_m_s,
+                              -h / sigma_m_s, gtsam.noiseModel.Unit.Create(2))
+    return gtsam.LinearContainerFactor(jf, lin)

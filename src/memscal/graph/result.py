@@ -18,7 +18,7 @@ from memscal.graph import factors as fx
 from memscal.graph import groups
 from memscal.identification import identify_gauss_markov
 from memscal.nav import transform
-from memscal.quality import assess, clock_warnings, too_little_determined
+from memscal.quality import POORLY_DETERMINED_RATIO, assess, clock_warnings, too_little_determined
 
 
 @dataclass
@@ -129,6 +129,7 @@ class CalibrationResult:
                                  "position": cfg.use_position,
                                  "increments": cfg.use_increments,
                                  "standstill": cfg.use_standstill,
+                                 "vehicle": cfg.vehicle,
                                  "increments_from": "reference IMU" if "rimu_w" in m
                                  else "GNSS fixes" if meta.extra.get("reference_kind")
                                  == "gnss" else "reference attitude and velocity"},
@@ -166,6 +167,15 @@ class CalibrationResult:
                 "note": "the log's declared mounting; the matrices' antisymmetric parts hold "
                         "any small error of it (calibrate --estimate ...,mounting to "
                         "estimate it)"},
+            "vehicle": None if cfg.vehicle is None else {
+                "model": cfg.vehicle,
+                "nhc_sigma_m_s": cfg.nhc_sigma_m_s * smoother.nhc_scale,
+                "nhc_sigma_configured_m_s": cfg.nhc_sigma_m_s,
+                "nhc_point_m": list(cfg.nhc_point_m or (0.0, 0.0, 0.0)),
+                "note": "non-holonomic constraints (no lateral or vertical velocity of the "
+                        "no-slip point, at nhc_point_m from the reference point, vehicle "
+                        "axes) at every keyframe, their sigma widened where the residuals "
+                        "asked for it (memscal.vehicle)"},
             "covariance": cov[:fx.CAL_DIM, :fx.CAL_DIM].tolist(),
             "covariance_order": list(fx.CAL_NAMES),
         }
@@ -265,9 +275,12 @@ def _split_mounting(smoother, c, cov):
     sigma = np.sqrt(np.diag(full[fx.C_DIM:, fx.C_DIM:]))
     coarse = stage["coarse"]
     c_dec = mt.dcm(stage["declared_rpy_rad"])
+    undetermined = [axis for axis, s_ in zip("xyz", sigma, strict=True)
+                    if s_ > POORLY_DETERMINED_RATIO * prior.mount_sigma_rad]
     report = {
         "estimated": True,
         "rpy_deg": np.degrees(rpy).tolist(), "sigma_deg": np.degrees(sigma).tolist(),
+        "undetermined_axes": undetermined,
         "declared_rpy_deg": np.degrees(stage["declared_rpy_rad"]).tolist(),
         "change_from_declared_deg": float(np.degrees(np.linalg.norm(
             mt.rotation_error(c_dec, c_total)))),
@@ -276,10 +289,13 @@ def _split_mounting(smoother, c, cov):
         "coarse": None if coarse is None else {
             "rpy_deg": np.degrees(coarse["rpy_rad"]).tolist(),
             "intervals": coarse["intervals"], "spread": coarse["spread"],
-            "residual_fraction": coarse["residual_fraction"]},
+            "residual_fraction": coarse["residual_fraction"],
+            "scatter_deg": coarse.get("scatter_deg")},
         "note": "rotation MEMS case -> reference body; sigma_deg: the rotation error about "
                 "the MEMS axes. The matrices are relative to it: the rotation both triads "
                 "share is the mounting, asym(Kg) + asym(Ka) = 0 (docs/coefficients.md)"
+                + ("; undetermined_axes (MEMS axes): the sigma is more than half the prior's,"
+                   " the data hardly see that rotation" if undetermined else "")
                 + ("" if coarse is not None else "; the log did not move enough for the "
                    "coarse stage: linearized about the declared mounting")}
     return (c, full[:fx.C_DIM, :fx.C_DIM], pm, np.sqrt(np.diag(pfull))[:fx.C_DIM],

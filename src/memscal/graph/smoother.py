@@ -34,7 +34,7 @@ from memscal.graph.config import SmootherConfig
 from memscal.graph.prior import CalibrationPrior
 from memscal.io.records import CalibrationLog, ImuSamples, LogMetadata, ReferenceNav
 from memscal.io.timing import SampleClock
-from memscal.nav import increments
+from memscal.nav import increments, transform
 from memscal.nav.epochs import Epochs, outages, select_epochs
 from memscal.nav.error_model import correct
 from memscal.reference_model import FamilyErrors
@@ -227,6 +227,7 @@ class Smoother:
         # keyframe each reference factor of the last graph observes
         self.rejected: dict[int, dict] = {}
         self._reference_factor_kf: dict[int, int] = {}
+        self.nhc_scale = 1.0           # the vehicle constraints' sigma scale (_tune_vehicle)
 
     def start_from_coarse(self, coarse: dict | None) -> None:
         """Linearize the first chunks at the coarse-stage biases (memscal.graph.coarse)
@@ -505,6 +506,8 @@ class Smoother:
         else:
             self._reference_factors(lo, start, n_kf, m, first, init, add)
         self._standstill(lo, start, n_kf, m, values, first, init is not None, add)
+        if cfg.vehicle is not None:
+            self._vehicle_factors(lo, start, n_kf, m, lin, values, add)
         if first:
             if init is None:
                 values.insert(fx.C_KEY, pr.mean.copy())
@@ -733,6 +736,37 @@ class Smoother:
             for key in list(values.keys()):
                 if gtsam.Symbol(key).chr() == ord("s") and key not in used:
                     values.erase(key)   # would be left unconstrained
+
+    def _vehicle_factors(self, lo: int, start: int, n_kf: int, m: dict, lin: _Lin,
+                         values: gtsam.Values, add) -> None:
+        """A car's non-holonomic constraints (memscal.vehicle) at keyframes lo+start ..
+        lo+n_kf-1, linearized at the values, with the sigma the tuning left
+        (``self.nhc_scale``); the body rate is the raw MEMS rate less the estimated bias."""
+        cfg, meta = self.cfg, self.meta
+        c_vm = transform.euler_to_dcm(*meta.mounting_rpy_rad)
+        point = np.zeros(3) if cfg.nhc_point_m is None else np.asarray(cfg.nhc_point_m, float)
+        arm_m = c_vm.T @ (np.asarray(meta.lever_arm_m, float) - point)
+        sigma = cfg.nhc_sigma_m_s * self.nhc_scale
+        for j in range(start, n_kf):
+            k = lo + j
+            add(fx.nonholonomic_factor(k, values.atPose3(fx.X(k)), values.atVector(fx.V(k)),
+                                       c_vm, m["rate_b"][j] - lin.bg, arm_m, sigma), "vehicle")
+
+    def _tune_vehicle(self, solved: tuple, sigma, history) -> tuple:
+        """The NHC sigma scaled by sqrt(chi2/dim) of the vehicle factors while that is above
+        quality's warn limit (slip and suspension larger than assumed), never below the
+        configured sigma, up to VEHICLE_TUNING_ROUNDS re-solves; ``solved`` as in
+        _estimate_lever_arm."""
+        from memscal.graph.result import _residuals
+
+        for _ in range(VEHICLE_TUNING_ROUNDS):
+            est, _, graph, kinds, _, lin, c_lin = solved
+            r = _residuals(graph, est, kinds).get("vehicle")
+            if r is None or r["chi2_per_dim"] <= VEHICLE_RETUNE_CHI2_PER_DIM:
+                break
+            self.nhc_scale *= float(np.sqrt(r["chi2_per_dim"]))
+            solved = self._relinearize(est, lin, c_lin, sigma, history, 0)
+        return solved
 
     # --------------------------------------------------------------------------- solving
     def step(self, final: bool = False) -> PartialEstimate | None:
@@ -1120,6 +1154,9 @@ class Smoother:
                         (est, cov_of, graph, kinds, m, lin, c_lin), sigma, history, 0)
                 est, cov_of, graph, kinds, m, lin, c_lin = self._reject_outliers(
                     (est, cov_of, graph, kinds, m, lin, c_lin), sigma, history)
+                if self.cfg.vehicle is not None:
+                    est, cov_of, graph, kinds, m, lin, c_lin = self._tune_vehicle(
+                        (est, cov_of, graph, kinds, m, lin, c_lin), sigma, history)
             if rnd == 0 and adapt:
                 why = self._contradicted(graph, est, kinds)
                 if self.cfg.adapt_reference_errors == "auto" and why is None:
@@ -1185,6 +1222,11 @@ class Smoother:
         self.timings["final"] = time.perf_counter() - t0
         return CalibrationResult.build(self, est, cov, graph, kinds, m, lin, history, rb_cov)
 
+
+#: Re-solves with a wider NHC sigma at most, and the vehicle factors' chi2/dim above which
+#: their sigma is widened (memscal.quality's warn limit).
+VEHICLE_TUNING_ROUNDS = 3
+VEHICLE_RETUNE_CHI2_PER_DIM = 1.5
 
 #: An adaptation round whose re-solve moves no calibration estimate by more than this many
 #: sigmas, and no sigma by more than this fraction, ends the adaptation: a weakly determined

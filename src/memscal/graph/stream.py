@@ -38,7 +38,17 @@ def _run(meta: LogMetadata, batches: Iterable[tuple[str, object]], cfg: Smoother
     coarse)."""
     factory, meta, noise_report = fill_missing_noise(factory, meta, noise)
     mount = None
-    if "mounting" in (cfg.estimate_groups or ()):
+    vehicle = meta.extra.get("gnss_alignment", {}).get("vehicle_mounting")
+    if "mounting" in (cfg.estimate_groups or ()) and meta.extra.get("reference_kind") == "gnss":
+        # against GNSS the stand-in attitude is the MEMS's own: only the course over ground
+        # (memscal.vehicle, already declared in meta) says where the vehicle points
+        mount = {"declared_rpy_rad": np.asarray(meta.mounting_rpy_rad if vehicle is None
+                                                else vehicle["declared_rpy_rad"], float),
+                 "coarse": None if vehicle is None else {
+                     "rpy_rad": np.asarray(vehicle["rpy_rad"]), "intervals": vehicle["epochs"],
+                     "spread": None, "residual_fraction": None,
+                     "scatter_deg": vehicle["scatter_deg"]}}
+    elif "mounting" in (cfg.estimate_groups or ()):
         # the large rotation first, from the motion: the smoother linearizes about it
         mount = {"declared_rpy_rad": np.asarray(meta.mounting_rpy_rad, float),
                  "coarse": None if head is None else coarse_mounting(*head(), meta)}
@@ -71,7 +81,7 @@ def calibrate(log: CalibrationLog, config: SmootherConfig | None = None,
     calibrated against the GNSS (memscal.gnss_reference)."""
     cfg = config or SmootherConfig()
     if reference_kind(log) != "ins":
-        log = with_gnss_reference(log, cfg.estimate_time_offset)
+        log = with_gnss_reference(log, cfg.estimate_time_offset, cfg.vehicle)
         cfg = gnss_config(cfg, log)
     step_s = cfg.chunk_keyframes * cfg.keyframe_dt_s
     streams = {"mems": log.mems, "reference": log.reference,

@@ -17,6 +17,7 @@ from memscal.graph.config import ADAPT_CHOICES
 from memscal.service.api import RequestError
 from memscal.service.config import ROLES
 from memscal.service.worker import SMOOTHER_OPTIONS
+from memscal.vehicle import VEHICLES
 
 #: Largest ``limit`` of a listing (jobs, history).
 MAX_LIST_LIMIT = 10000
@@ -46,7 +47,7 @@ def check_options(options: Any) -> dict:
 
     if not isinstance(options, dict):
         raise RequestError("submit: 'options' must be a JSON object", "bad_payload")
-    known = {*SMOOTHER_OPTIONS, "factory", "truth"}
+    known = {*SMOOTHER_OPTIONS, "nhc_point_m", "factory", "truth"}
     unknown = sorted(set(options) - known)
     if unknown:
         raise RequestError(f"submit: unknown option(s) {', '.join(unknown)}; known: "
@@ -75,6 +76,15 @@ def check_options(options: Any) -> dict:
     if options.get("adapt_reference_errors", "auto") not in ADAPT_CHOICES:
         raise RequestError("submit: option adapt_reference_errors must be one of "
                            f"{', '.join(ADAPT_CHOICES)}", "bad_payload")
+    if options.get("vehicle") is not None and options["vehicle"] not in VEHICLES:
+        raise RequestError(f"submit: option vehicle must be one of {', '.join(VEHICLES)}",
+                           "bad_payload")
+    arm = options.get("nhc_point_m")
+    if arm is not None and not (isinstance(arm, list) and len(arm) == 3 and all(
+            isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+            and abs(x) < 100.0 for x in arm)):
+        raise RequestError("submit: option nhc_point_m must be three finite numbers (m, "
+                           "vehicle axes, within 100 m)", "bad_payload")
     if "estimate_groups" in options:
         from memscal.graph.groups import parse_groups
 

@@ -38,7 +38,8 @@ SMOOTHER_OPTIONS = {"keyframe_dt_s": float, "chunk_keyframes": int, "use_increme
                     "use_attitude": bool, "use_velocity": bool, "use_position": bool,
                     "use_standstill": bool, "final_solver": str,
                     "estimate_time_offset": bool, "regularize_stamps": bool,
-                    "estimate_groups": str, "auto_hold": bool, "adapt_reference_errors": str}
+                    "estimate_groups": str, "auto_hold": bool, "adapt_reference_errors": str,
+                    "vehicle": str}
 
 
 def smoother_config(options: dict):
