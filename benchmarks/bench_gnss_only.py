@@ -7,7 +7,9 @@ adds on the same drive.
 Each drive: the independent simulator (its own trajectory, clocks and GNSS), gkv10-bench
 unit with its factory document, no reference IMU, a 1 m lever arm, 120 s standing plus
 ``--hours`` of driving. Rows: RTK at 5 Hz (2 cm, 0.02 m/s) and single point at 1 Hz (1.5 m,
-0.05 m/s), each with and without the receiver's velocities ("_novel"). Per drive the log's
+0.05 m/s), each with and without the receiver's velocities ("_novel"); "rtk_5hz_car": RTK with
+the unit mounted (180, 0, 180) + (0, -7, 5) deg, declared level, calibrated with --vehicle
+car (its mounting error in sigmas is reported per axis). Per drive the log's
 reference INS is dropped and the GNSS-only result compared with the truth; the same drive
 is also calibrated against its reference INS, and the sigma ratio GNSS-only / INS per
 coefficient group says what the INS adds.
@@ -34,7 +36,7 @@ import numpy as np
 
 from memscal.coefficients import COEFFICIENT_NAMES
 from memscal.ekf import chi2_band
-from memscal.graph import calibrate
+from memscal.graph import SmootherConfig, calibrate
 from memscal.graph.result import compare_with_truth
 from memscal.nav.free_inertial import free_inertial
 from memscal.sim.independent import IndependentConfig, simulate_independent
@@ -47,21 +49,30 @@ ROWS = {
 }
 ROWS["rtk_5hz_novel"] = ROWS["rtk_5hz"]
 ROWS["spp_1hz_novel"] = ROWS["spp_1hz"]
+#: --vehicle car with the unit mounted (180, 0, 180) + (0, -7, 5) deg, declared level
+ROWS["rtk_5hz_car"] = ROWS["rtk_5hz"]
+CAR_MOUNT_DEG = (180.0, 7.0, 175.0)      # (180, 0, 180) then (0, -7, 5), as roll, pitch, yaw
 GROUPS = {"gyro bias": slice(0, 3), "accel bias": slice(3, 6), "gyro matrix": slice(6, 15),
           "accel matrix": slice(15, 24)}
 
 
 def run_case(args: tuple) -> dict:
     row, seed, driving_s = args
+    car = row.endswith("_car")
     sim = simulate_independent(IndependentConfig(
         seed=seed, driving_s=driving_s, stationary_s=120.0, reference_imu=None,
-        lever_arm_m=(0.5, -0.3, -0.8), **ROWS[row]))
+        lever_arm_m=(0.5, -0.3, -0.8), mounting_rpy_deg=CAR_MOUNT_DEG if car else (0, 0, 0),
+        **ROWS[row]))
     gnss = sim.log.gnss
     if row.endswith("_novel"):
         gnss = replace(gnss, vel_ned_m_s=None, vel_sigma_m_s=None)
+    meta = sim.log.metadata
+    if car:                               # the INS run keeps the declared (true) mounting
+        meta = replace(meta, mounting_rpy_rad=np.zeros(3))
     t0 = time.perf_counter()
     try:
-        g = calibrate(replace(sim.log, reference=None, reference_imu=None, gnss=gnss))
+        g = calibrate(replace(sim.log, reference=None, reference_imu=None, gnss=gnss,
+                              metadata=meta), SmootherConfig(vehicle="car" if car else None))
     except Exception as exc:             # a failure is a result here
         return {"row": row, "seed": seed, "error": str(exc).splitlines()[0],
                 "within_3_sigma": 0, "nees": float("inf"), "verdict": "error"}
@@ -79,7 +90,9 @@ def run_case(args: tuple) -> dict:
             "error_sigma": cg["error_sigma"], "ins_within_3_sigma": ci["within_3_sigma"],
             "ins_nees": ci["nees"], "sigma_ratio": dict(zip(COEFFICIENT_NAMES,
                                                             ratio.tolist(), strict=True)),
-            "final_ds_m": ds, "run_time_s": t_gnss}
+            "final_ds_m": ds, "run_time_s": t_gnss,
+            "mounting_error_sigma": (cg["mounting"] or {}).get("error_sigma"),
+            "mounting_sigma_deg": g.report["mounting"].get("sigma_deg")}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -116,6 +129,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{row:16s} {min(x['within_3_sigma'] for x in ls):9d} {100 * frac:8.1f}% "
               f"{np.mean([x['nees'] for x in ls]):9.1f} [{lo:5.1f},{hi:5.1f}]  {verdicts:8s}  "
               f"{dss:>30s}  {ratios}")
+        mounts = [x["mounting_error_sigma"] for x in ls if x.get("mounting_error_sigma")]
+        if mounts:
+            print(f"{'':16s} mounting error / sigma (roll, pitch, yaw), worst |.| over the seeds:"
+                  f" {np.round(np.max(np.abs(mounts), axis=0), 2).tolist()}; sigma, deg: "
+                  f"{np.round(np.median([x['mounting_sigma_deg'] for x in ls], axis=0), 3)}")
     return 0
 
 

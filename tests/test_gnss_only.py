@@ -163,3 +163,59 @@ def test_without_a_standstill_the_gyro_bias_comes_from_the_motion():
     err_deg_s = np.degrees(np.abs(bias - true))
     assert err_deg_s[:2].max() < 0.02, (np.degrees(bias), np.degrees(true))
     assert err_deg_s[2] <= np.degrees(abs(true[2])) + 0.02, (np.degrees(bias), np.degrees(true))
+
+
+def _flipped_mounting_rpy_deg():
+    """(180, 0, 180) deg followed by (0, -7, 5) deg, as roll, pitch, yaw (MEMS -> vehicle)."""
+    c = (transform.euler_to_dcm(*np.radians([180.0, 0.0, 180.0]))
+         @ transform.euler_to_dcm(*np.radians([0.0, -7.0, 5.0])))
+    return tuple(np.degrees(transform.dcm_to_euler(c)))
+
+
+def test_a_car_recovers_a_flipped_mounting_against_gnss_alone():
+    """--vehicle car on 10 min of RTK with the unit mounted (180, 0, 180) + (0, -7, 5) deg
+    and declared level: the non-holonomic constraints tie pitch and yaw, the 1-m lever arm
+    the roll; the mounting within 3 sigma on every axis, the coefficients within theirs."""
+    from memscal.graph.config import SmootherConfig
+
+    sim = simulate_independent(IndependentConfig(
+        seed=1, driving_s=600.0, stationary_s=120.0, reference_imu=None,
+        mounting_rpy_deg=_flipped_mounting_rpy_deg(), declared_mounting_rpy_deg=(0, 0, 0),
+        lever_arm_m=LEVER_M, **RTK))
+    res = calibrate(_gnss_only(sim.log), SmootherConfig(vehicle="car"))
+    cmp = compare_with_truth(res, sim.truth)
+    rep = res.report
+    assert rep["vehicle"]["model"] == "car" and rep["standstill"]["used"]
+    assert rep["mounting"]["estimated"] and rep["mounting"]["coarse"] is not None
+    assert cmp["mounting"]["within_3_sigma"] == 3, cmp["mounting"]
+    assert max(rep["mounting"]["sigma_deg"][1:]) < 0.1     # pitch and yaw: NHC
+    assert cmp["within_3_sigma"] >= 22, cmp["error_sigma"]
+    assert rep["quality"]["verdict"] != "fail", rep["quality"]["reasons"]
+
+
+def _unseen_mounting(seed: int) -> dict:
+    from memscal.graph.config import SmootherConfig
+    from memscal.graph.groups import DEFAULT_GROUPS
+
+    sim = simulate_independent(IndependentConfig(
+        seed=seed, driving_s=300.0, stationary_s=60.0, reference_imu=None,
+        mounting_rpy_deg=(0.0, 0.0, 0.0), lever_arm_m=(0.0, 0.0, 0.0), **RTK))
+    res = calibrate(_gnss_only(sim.log),
+                    SmootherConfig(estimate_groups=(*DEFAULT_GROUPS, "mounting")))
+    return compare_with_truth(res, sim.truth)["mounting"]
+
+
+def test_against_gnss_alone_the_mounting_sigma_is_honest():
+    """GNSS alone, no lever arm, no vehicle constraints: little observes the rotation of
+    the triads against the body, and what the sigma says must hold. Before the IMU factors
+    carried the Earth rate's dependence on the attitude and exact matrix-to-bias maps, with
+    10 sub-blocks, this seed's mounting came out 0.06 deg sure and 7-10 sigma off."""
+    got = _unseen_mounting(1)
+    assert got["within_3_sigma"] == 3, got
+
+
+@pytest.mark.slow
+def test_against_gnss_alone_the_mounting_sigma_is_honest_over_seeds():
+    """The same on three seeds (before: 10, 3.5 and 4.9 sigma on the worst axis)."""
+    worst = [max(abs(x) for x in _unseen_mounting(seed)["error_sigma"]) for seed in (1, 2, 3)]
+    assert max(worst) < 3.0, worst

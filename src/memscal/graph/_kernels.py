@@ -98,3 +98,110 @@ def interval_subdeltas(dth, dv, dt, idx, n_sub):  # pragma: no cover - compiled
                 t_blk = 0.0
                 blk += 1
     return theta, vel, pos, dts
+
+
+@njit(cache=True)
+def matrix_error_sensitivities(dth, dv, dt, idx, t_a, t_g):  # pragma: no cover - compiled
+    """First-order effect on each interval's preintegrated rotation and velocity deltas
+    (interval i: samples idx[i]+1 .. idx[i+1]) of a constant bias and of a matrix error,
+    sample by sample: the data's error is e_s = T dK x_s per sample (x_s the rate or
+    specific force, T = t_g or t_a = (I + K^)^-1, dK row-major as vec (9)).
+
+    Returns per interval G = sum R_s dt (velocity per accelerometer bias), W (3, 9) the
+    velocity per vec(dK_a), Vb (3, 3) the velocity per gyro bias through the attitude it
+    builds up (-sum R_s [dv_s x] phi_s), VK (3, 9) the same per vec(dK_g), Tb (3, 3) and
+    TK (3, 9) the rotation (end frame) per gyro bias and per vec(dK_g). R_s: the body
+    rotation at the middle of sample s relative to the interval's first frame (first order
+    in dth); phi_s the attitude error built up until then, in the sample's frame."""
+    k_int = idx.shape[0] - 1
+    g = np.zeros((k_int, 3, 3))
+    w = np.zeros((k_int, 3, 9))
+    vb = np.zeros((k_int, 3, 3))
+    vk = np.zeros((k_int, 3, 9))
+    tb = np.zeros((k_int, 3, 3))
+    tk = np.zeros((k_int, 3, 9))
+    r = np.empty((3, 3))
+    step = np.empty((3, 3))
+    pb = np.empty((3, 3))
+    pk = np.empty((3, 9))
+    ek = np.empty((3, 9))
+    cb = np.empty((3, 3))
+    ck = np.empty((3, 9))
+    nb = np.empty((3, 3))
+    nk = np.empty((3, 9))
+    for i in range(k_int):
+        q0, q1, q2, q3 = 1.0, 0.0, 0.0, 0.0
+        pb[:, :] = 0.0
+        pk[:, :] = 0.0
+        for k in range(idx[i] + 1, idx[i + 1] + 1):
+            a0, a1, a2 = dth[k, 0], dth[k, 1], dth[k, 2]
+            m0, m1, m2, m3 = _qmul(q0, q1, q2, q3, 1.0, 0.25 * a0, 0.25 * a1, 0.25 * a2)
+            nm = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2 + m3 * m3)
+            _dcm(m0 / nm, m1 / nm, m2 / nm, m3 / nm, r)
+            h = dt[k]
+            x0, x1, x2 = dv[k, 0], dv[k, 1], dv[k, 2]
+            for a in range(3):
+                for b in range(3):
+                    for c in range(3):
+                        ek[a, 3 * b + c] = t_g[a, b] * dth[k, c]
+            # the attitude errors at the sample's middle (half its own), -[dv x] of them
+            for col in range(3):
+                p0 = pb[0, col] + (0.5 * h if col == 0 else 0.0)
+                p1 = pb[1, col] + (0.5 * h if col == 1 else 0.0)
+                p2 = pb[2, col] + (0.5 * h if col == 2 else 0.0)
+                cb[0, col] = -(x1 * p2 - x2 * p1)
+                cb[1, col] = -(x2 * p0 - x0 * p2)
+                cb[2, col] = -(x0 * p1 - x1 * p0)
+            for col in range(9):
+                p0 = pk[0, col] + 0.5 * ek[0, col]
+                p1 = pk[1, col] + 0.5 * ek[1, col]
+                p2 = pk[2, col] + 0.5 * ek[2, col]
+                ck[0, col] = -(x1 * p2 - x2 * p1)
+                ck[1, col] = -(x2 * p0 - x0 * p2)
+                ck[2, col] = -(x0 * p1 - x1 * p0)
+            for a in range(3):
+                for b in range(3):
+                    rab = r[a, b]
+                    g[i, a, b] += rab * h
+                    for c in range(3):
+                        vb[i, a, c] += rab * cb[b, c]
+                        tac = rab * t_a[b, c]
+                        for e in range(3):
+                            w[i, a, 3 * c + e] += tac * dv[k, e]
+                    for c in range(9):
+                        vk[i, a, c] += rab * ck[b, c]
+            # errors built up to the sample's end, carried into the next sample's frame
+            q0, q1, q2, q3 = _qmul(q0, q1, q2, q3, 1.0, 0.5 * a0, 0.5 * a1, 0.5 * a2)
+            nq = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
+            q0, q1, q2, q3 = q0 / nq, q1 / nq, q2 / nq, q3 / nq
+            ns = math.sqrt(1.0 + 0.25 * (a0 * a0 + a1 * a1 + a2 * a2))
+            _dcm(1.0 / ns, 0.5 * a0 / ns, 0.5 * a1 / ns, 0.5 * a2 / ns, step)
+            for a in range(3):
+                for col in range(3):
+                    acc = 0.0
+                    for b in range(3):
+                        acc += step[b, a] * (pb[b, col] + (h if b == col else 0.0))
+                    nb[a, col] = acc
+                for col in range(9):
+                    acc = 0.0
+                    for b in range(3):
+                        acc += step[b, a] * (pk[b, col] + ek[b, col])
+                    nk[a, col] = acc
+            pb[:, :] = nb
+            pk[:, :] = nk
+        tb[i] = pb
+        tk[i] = pk
+    return g, w, vb, vk, tb, tk
+
+
+@njit(cache=True)
+def _dcm(q0, q1, q2, q3, r):
+    r[0, 0] = q0 * q0 + q1 * q1 - q2 * q2 - q3 * q3
+    r[0, 1] = 2 * (q1 * q2 - q0 * q3)
+    r[0, 2] = 2 * (q1 * q3 + q0 * q2)
+    r[1, 0] = 2 * (q1 * q2 + q0 * q3)
+    r[1, 1] = q0 * q0 - q1 * q1 + q2 * q2 - q3 * q3
+    r[1, 2] = 2 * (q2 * q3 - q0 * q1)
+    r[2, 0] = 2 * (q1 * q3 - q0 * q2)
+    r[2, 1] = 2 * (q2 * q3 + q0 * q1)
+    r[2, 2] = q0 * q0 - q1 * q1 - q2 * q2 + q3 * q3

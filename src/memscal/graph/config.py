@@ -98,7 +98,12 @@ class SmootherConfig:
     keyframe_dt_s: float = 1.0
     chunk_keyframes: int = 100
     relinearize_chunks: bool = True     # preintegrate each chunk with the estimate so far
-    imu_substeps: int = 10              # pseudo-samples per interval fed to gtsam
+    # sub-blocks per interval fed to gtsam as pseudo-samples (memscal.graph.factors.
+    # pseudo_samples): gtsam's velocity-per-gyro-bias Jacobian is off by 1 / (2 n) of itself,
+    # which (through gravity) makes a rotation of the triads against the body look observed
+    # where nothing observes it (against GNSS alone, 10 sub-blocks put the mounting's roll
+    # 4-6 sigma off; 40 leave it within 1 sigma at the same cost)
+    imu_substeps: int = 40
     outer_iterations: int = 3
     convergence_sigma: float = 0.3
     final_solver: str = "isam2"         # "isam2" (batch, QR) or "lm" (Levenberg-Marquardt)

@@ -111,28 +111,93 @@ def pseudo_samples(theta, vel, pos, dts):
 
     gtsam 4.3 (TangentPreintegration) updates theta' = theta + Jr(theta)^-1 omega dt,
     v' = v + Exp(theta) acc dt, p' = p + v dt + Exp(theta) acc dt^2 / 2 (checked
-    numerically). Each sub-block becomes two pseudo-samples of half its length: the first
-    carries the rotation, omega dt = Jr(theta_prev) (theta - theta_prev), and both carry
-    the accelerations U, W (in the interval's first frame) that solve
-    ``dv = (U + W) h`` and ``dp - 2 h v_prev = h^2 (3 U + W) / 2``.
-    theta, vel, pos: (K, n, 3) at sub-block ends; dts (K, n). Returns (K, 2n, ...) arrays.
+    numerically). Each sub-block becomes two pseudo-samples of half its length, each
+    carrying half the rotation (to the mean rotation vector, then to the end: omega dt =
+    Jr(theta_start) (theta_end - theta_start)), and the accelerations U, W (in the
+    interval's first frame) that solve ``dv = (U + W) h`` and ``dp - 2 h v_prev = h^2 (3 U
+    + W) / 2``. gtsam's bias Jacobians are its own Euler sums over the pseudo-samples: the
+    rotation's per gyro bias is then second order in the sub-block length, the velocity's
+    per gyro bias first order (its error is 1 / (2 n) of it for n sub-blocks, measured:
+    SmootherConfig.imu_substeps). theta, vel, pos: (K, n, 3) at sub-block ends; dts
+    (K, n). Returns (K, 2n, ...) arrays.
     """
     th_prev = np.concatenate([np.zeros_like(theta[:, :1]), theta[:, :-1]], axis=1)
     v_prev = np.concatenate([np.zeros_like(vel[:, :1]), vel[:, :-1]], axis=1)
     p_prev = np.concatenate([np.zeros_like(pos[:, :1]), pos[:, :-1]], axis=1)
-    rot0, jr = _so3_exp_and_jr(th_prev)
-    rot1, _ = _so3_exp_and_jr(theta)
+    th_mid = 0.5 * (th_prev + theta)
+    rot0, jr0 = _so3_exp_and_jr(th_prev)
+    rot_mid, jr_mid = _so3_exp_and_jr(th_mid)
     h = 0.5 * dts[..., None]
     dv = vel - v_prev
     u = (pos - p_prev - 2.0 * h * v_prev) / h**2 - dv / (2.0 * h)
     w = dv / h - u
     k, n = dts.shape
-    omega = np.zeros((k, 2 * n, 3))
+    omega = np.empty((k, 2 * n, 3))
     acc = np.empty((k, 2 * n, 3))
-    omega[:, 0::2] = np.einsum("knij,knj->kni", jr, theta - th_prev) / h
+    omega[:, 0::2] = np.einsum("knij,knj->kni", jr0, th_mid - th_prev) / h
+    omega[:, 1::2] = np.einsum("knij,knj->kni", jr_mid, theta - th_mid) / h
     acc[:, 0::2] = np.einsum("knji,knj->kni", rot0, u)
-    acc[:, 1::2] = np.einsum("knji,knj->kni", rot1, w)
+    acc[:, 1::2] = np.einsum("knji,knj->kni", rot_mid, w)
     return omega, acc, np.repeat(0.5 * dts, 2, axis=1)
+
+
+#: The Earth's rotation in ECEF, rad/s: the IMU factors' frame rate (coriolis_precompensated).
+OMEGA_IE_E = np.array([0.0, 0.0, 7.292115e-5])
+
+
+def coriolis_precompensated(theta, vel, pos, dts, rot_be, pos_e, vel_e, gravity_e):
+    """Sub-block deltas (as pseudo_samples takes them) adjusted for the Earth terms that
+    gtsam's ImuFactor applies (PreintegrationParams omegaCoriolis: Earth rate, Coriolis and
+    the centrifugal term), so that at the attitude, position and velocity the data were
+    prepared with (rot_be (K, 3, 3), pos_e, vel_e (K, 3), ECEF; gravity_e (K, 3)) the
+    factor predicts exactly what the data say (Earth rate and Coriolis removed per sample,
+    centrifugal in normal gravity), and away from them it follows the Earth terms'
+    dependence on the state. Without that the linear system takes the Earth rate as data
+    fixed in body axes.
+
+    gtsam's prediction depends on the preintegrated deltas alone, so the adjustment is
+    found on a two-sample stand-in of each interval: first as NavState.coriolis writes it
+    (second order), then by two Newton steps against gtsam's own prediction, so that the
+    wheel's exact formula does not matter (< 1e-9 rad and m/s left). It is spread over the
+    sub-blocks in proportion to time (position: its square). theta, vel, pos (K, n, 3) at
+    sub-block ends in the interval's first frame, dts (K, n)."""
+    t = np.cumsum(dts, axis=1)[..., None]
+    big_t = t[:, -1, 0]
+    frac = t / t[:, -1:]
+    w_b = np.einsum("kji,j->ki", rot_be, OMEGA_IE_E) * big_t[:, None]
+    c_b = np.einsum("kji,kj->ki", rot_be, np.cross(OMEGA_IE_E, vel_e))
+    z_b = np.einsum("kji,kj->ki", rot_be, np.cross(OMEGA_IE_E, np.cross(OMEGA_IE_E, pos_e)))
+    th_end = theta[:, -1] + w_b
+    v_end = vel[:, -1] + (2.0 * c_b + z_b) * big_t[:, None]
+    p_end = pos[:, -1] + (c_b + 0.5 * z_b) * big_t[:, None] ** 2
+    _, jr = _so3_exp_and_jr(theta[:, -1])
+    r_want = np.einsum("kij,kjl->kil", rot_be, _so3_exp_and_jr(theta[:, -1])[0])
+    tt = big_t[:, None]
+    v_want = vel_e + gravity_e * tt + np.einsum("kij,kj->ki", rot_be, vel[:, -1])
+    p_want = (pos_e + vel_e * tt + 0.5 * gravity_e * tt**2
+              + np.einsum("kij,kj->ki", rot_be, pos[:, -1]))
+    states = [gtsam.NavState(gtsam.Rot3(rot_be[k]), pos_e[k], vel_e[k])
+              for k in range(theta.shape[0])]
+    params = []
+    for k in range(theta.shape[0]):
+        pk = gtsam.PreintegrationParams(np.asarray(gravity_e[k], float))
+        pk.setOmegaCoriolis(OMEGA_IE_E)
+        params.append(pk)
+    for _ in range(2):
+        om, acc, dt = pseudo_samples(th_end[:, None], v_end[:, None], p_end[:, None], tt)
+        for k in range(theta.shape[0]):
+            pim = gtsam.PreintegratedImuMeasurements(params[k], _ZERO_BIAS)
+            pim.integrateMeasurement(acc[k, 0], om[k, 0], dt[k, 0])
+            pim.integrateMeasurement(acc[k, 1], om[k, 1], dt[k, 1])
+            got = pim.predict(states[k], _ZERO_BIAS)
+            e_rot = gtsam.Rot3.Logmap(gtsam.Rot3(got.attitude().matrix().T @ r_want[k]))
+            th_end[k] += np.linalg.solve(jr[k], e_rot)
+            r_i = rot_be[k]
+            v_end[k] += r_i.T @ (v_want[k] - got.velocity())
+            p_end[k] += r_i.T @ (p_want[k] - got.position())
+    return (theta + (th_end - theta[:, -1])[:, None] * frac,
+            vel + (v_end - vel[:, -1])[:, None] * frac,
+            pos + (p_end - pos[:, -1])[:, None] * frac**2)
 
 
 def imu_factor(k: int, omegas, accs, dts, gravity_e, gyro_noise: float, accel_noise: float,
@@ -148,6 +213,8 @@ def imu_factor(k: int, omegas, accs, dts, gravity_e, gyro_noise: float, accel_no
     params.setGyroscopeCovariance(np.eye(3) * gyro_noise**2)
     params.setAccelerometerCovariance(np.eye(3) * accel_noise**2)
     params.setIntegrationCovariance(np.eye(3) * integration_sigma**2)
+    # the data are prepared for it (coriolis_precompensated)
+    params.setOmegaCoriolis(OMEGA_IE_E)
     pim = gtsam.PreintegratedImuMeasurements(params, _ZERO_BIAS)
     for i in range(dts.shape[0]):
         pim.integrateMeasurement(accs[i], omegas[i], dts[i])
@@ -172,7 +239,7 @@ def drift_factors(k0: int, lin: dict, lin_prev: dict, phi_a, phi_g, q_sigma, iv:
     eye = np.eye(3)
 
     def shifted(name):
-        first = np.zeros(3) if iv_prev is None else iv_prev[name]
+        first = np.zeros_like(iv[name][0]) if iv_prev is None else iv_prev[name]
         return np.vstack([first[None, :], iv[name][:-1]])
 
     t_a, t_g = eye + lin["ka"], eye + lin["kg"]
@@ -185,7 +252,7 @@ def drift_factors(k0: int, lin: dict, lin_prev: dict, phi_a, phi_g, q_sigma, iv:
         prev[k][0] = lin_prev[k]
     tau_prev = np.full(n, float(lin["tau"]))
     tau_prev[0] = lin_prev["tau"]
-    up = {k: shifted(k) for k in ("u_a", "u_g", "du_a", "du_g")}
+    up = {k: shifted(k) for k in iv}
     a_next = np.zeros((6, 6))
     a_next[:3, :3], a_next[3:, 3:] = t_a, t_g
     a_prev = np.zeros((n, 6, 6))
@@ -195,21 +262,23 @@ def drift_factors(k0: int, lin: dict, lin_prev: dict, phi_a, phi_g, q_sigma, iv:
     r = np.arange(3)
     a_c[:, r, SL_BA.start + r] = -(1.0 - phi_a)
     a_c[:, 3 + r, SL_BG.start + r] = -(1.0 - phi_g)
-    for i in range(3):
-        a_c[:, i, SL_KA.start + 3 * i: SL_KA.start + 3 * i + 3] = \
-            -(iv["u_a"] - phi_a[:, i:i + 1] * up["u_a"])
-        a_c[:, 3 + i, SL_KG.start + 3 * i: SL_KG.start + 3 * i + 3] = \
-            -(iv["u_g"] - phi_g[:, i:i + 1] * up["u_g"])
+    a_c[:, :3, SL_KA] = -(iv["m_aa"] - phi_a[:, :, None] * up["m_aa"])
+    a_c[:, :3, SL_KG] = -(iv["m_ag"] - phi_a[:, :, None] * up["m_ag"])
+    a_c[:, 3:, SL_KG] = -(iv["m_gg"] - phi_g[:, :, None] * up["m_gg"])
     v_a, vp_a = iv["du_a"] @ t_a.T, np.einsum("nij,nj->ni", tp_a, up["du_a"])
     v_g, vp_g = iv["du_g"] @ t_g.T, np.einsum("nij,nj->ni", tp_g, up["du_g"])
     a_c[:, :3, SL_TAU.start] = -(v_a - phi_a * vp_a)
     a_c[:, 3:, SL_TAU.start] = -(v_g - phi_g * vp_g)
     mv = np.einsum
-    const_a = (lin["ba"] - phi_a * prev["ba"] + iv["u_a"] @ lin["ka"].T
-               - phi_a * mv("nij,nj->ni", prev["ka"], up["u_a"]) + lin["tau"] * v_a
+    const_a = (lin["ba"] - phi_a * prev["ba"] + iv["m_aa"] @ lin["ka"].ravel()
+               - phi_a * mv("nij,nj->ni", up["m_aa"], prev["ka"].reshape(n, 9))
+               + iv["m_ag"] @ lin["kg"].ravel()
+               - phi_a * mv("nij,nj->ni", up["m_ag"], prev["kg"].reshape(n, 9))
+               + lin["tau"] * v_a
                - phi_a * tau_prev[:, None] * vp_a + d[:, :3] - phi_a * d_prev[:, :3])
-    const_g = (lin["bg"] - phi_g * prev["bg"] + iv["u_g"] @ lin["kg"].T
-               - phi_g * mv("nij,nj->ni", prev["kg"], up["u_g"]) + lin["tau"] * v_g
+    const_g = (lin["bg"] - phi_g * prev["bg"] + iv["m_gg"] @ lin["kg"].ravel()
+               - phi_g * mv("nij,nj->ni", up["m_gg"], prev["kg"].reshape(n, 9))
+               + lin["tau"] * v_g
                - phi_g * tau_prev[:, None] * vp_g + d[:, 3:] - phi_g * d_prev[:, 3:])
     rhs = -np.hstack([const_a, const_g])
     out = []

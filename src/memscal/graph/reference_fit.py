@@ -287,20 +287,26 @@ def fit_drift(drift: np.ndarray, draws: list[gtsam.VectorValues], u: np.ndarray,
     smoothed per-interval drift (K, 6) [accel, gyro] and the posterior draws of B(k) and C
     (the same EM step: the drift's second moments are the smoothed series' plus its
     posterior covariance). The draws' drift, to first order in the corrections (memscal.
-    graph.smoother._drift_series): dd = (I + K^) dB - db - dK u - dtau (I + K^) du; u (K, 12)
-    the interval means [specific force, rate, their rates of change]. Normalized by the
+    graph.smoother._drift_series): dd = (I + K^) dB - db - M vec(dK) - dtau (I + K^) du;
+    u (K, 66) the interval rows of memscal.graph.smoother._interval_rows (means of specific
+    force and rate, their rates of change, the matrices M). Normalized by the
     current model's sigma gm_sigma (6,)."""
     n = drift.shape[0]
     runs = [(0, n)]
     t_a, t_g = np.eye(3) + lin.ka, np.eye(3) + lin.kg
+    from memscal.graph.smoother import matrix_maps
+
+    m_aa, m_ag, m_gg = matrix_maps(u)
     samples = []
     for d in draws:
         dc = d.at(fx.C_KEY)
         db = np.array([d.at(fx.B(k)) for k in range(n)])       # (K, 6) [accel, gyro]
         dka, dkg = dc[fx.SL_KA].reshape(3, 3), dc[fx.SL_KG].reshape(3, 3)
         tau = float(dc[fx.SL_TAU][0])
-        acc = db[:, :3] @ t_a.T - dc[fx.SL_BA] - u[:, 0:3] @ dka.T - tau * u[:, 6:9] @ t_a.T
-        gyr = db[:, 3:] @ t_g.T - dc[fx.SL_BG] - u[:, 3:6] @ dkg.T - tau * u[:, 9:12] @ t_g.T
+        acc = (db[:, :3] @ t_a.T - dc[fx.SL_BA] - m_aa @ dka.ravel() - m_ag @ dkg.ravel()
+               - tau * u[:, 6:9] @ t_a.T)
+        gyr = (db[:, 3:] @ t_g.T - dc[fx.SL_BG] - m_gg @ dkg.ravel()
+               - tau * u[:, 9:12] @ t_g.T)
         samples.append(np.hstack([acc, gyr]) / gm_sigma)
     norm = drift / gm_sigma
     out = {}

@@ -29,7 +29,7 @@ from memscal.coefficients import CoefficientSet
 from memscal.errors import MemscalError
 from memscal.graph import factors as fx
 from memscal.graph import groups, problem, reference_fit
-from memscal.graph._kernels import interval_subdeltas
+from memscal.graph._kernels import interval_subdeltas, matrix_error_sensitivities
 from memscal.graph.config import SmootherConfig
 from memscal.graph.prior import CalibrationPrior
 from memscal.io.records import CalibrationLog, ImuSamples, LogMetadata, ReferenceNav
@@ -142,18 +142,55 @@ class _Buffer:
         return self._view
 
 
+#: What the drift factors need of each interval (memscal.graph.factors.drift_factors).
+_INTERVAL_KEYS = ("u_a", "u_g", "du_a", "du_g", "m_aa", "m_ag", "m_gg")
+_MAPS = ("m_aa", "m_ag", "m_gg")
+
+
 def _interval(m: dict, j: int) -> dict:
-    """Interval j's mean corrected specific force and rate and their rates of change."""
-    return {k: m[k][j] for k in ("u_a", "u_g", "du_a", "du_g")}
+    """Interval j's mean corrected specific force and rate, their rates of change and the
+    maps of a matrix error onto the effective biases (m_aa, m_ag, m_gg: (3, 9))."""
+    return {k: m[k][j] for k in _INTERVAL_KEYS}
 
 
 def _interval_rows(m: dict) -> np.ndarray:
-    """(n, 12) rows [u_a, u_g, du_a, du_g] of the intervals in m."""
-    return np.hstack([m["u_a"], m["u_g"], m["du_a"], m["du_g"]])
+    """(n, 93) rows [u_a, u_g, du_a, du_g, m_aa, m_ag, m_gg (27 each)] of the intervals."""
+    n = m["u_a"].shape[0]
+    return np.hstack([m["u_a"], m["u_g"], m["du_a"], m["du_g"],
+                      *(m[k].reshape(n, 27) for k in _MAPS)])
 
 
 def _interval_of_row(row: np.ndarray) -> dict:
-    return {"u_a": row[0:3], "u_g": row[3:6], "du_a": row[6:9], "du_g": row[9:12]}
+    out = {"u_a": row[0:3], "u_g": row[3:6], "du_a": row[6:9], "du_g": row[9:12]}
+    for i, k in enumerate(_MAPS):
+        out[k] = row[12 + 27 * i:39 + 27 * i].reshape(3, 9)
+    return out
+
+
+def matrix_maps(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(m_aa, m_ag, m_gg) (n, 3, 9) of interval rows (_interval_rows)."""
+    return tuple(rows[:, 12 + 27 * i:39 + 27 * i].reshape(-1, 3, 9) for i in range(3))
+
+
+def _matrix_maps(dth, dv, dt, rel, lin) -> dict:
+    """Per interval, the maps of a matrix error vec(K - K^) onto (I + K^) B, the effective
+    biases (times I + K^) that move the interval's preintegrated rotation and velocity as
+    that error of the data does (memscal.graph._kernels.matrix_error_sensitivities):
+
+        (I + Kg^) Bg = m_gg vec(dKg),   (I + Ka^) Ba = m_aa vec(dKa) + m_ag vec(dKg)
+
+    m_gg matches the rotation, m_aa the velocity; m_ag takes out of the accelerometer's
+    share what Bg does to the velocity through the attitude it builds up, which is not
+    what the gyro matrix error does where the rate changes within the interval (a rotation
+    of the triads against the body then looked observed, pulled by gravity). For data
+    constant within the interval m_aa vec(dK) = dK u, m_gg likewise, m_ag = 0."""
+    eye = np.eye(3)
+    t_a, t_g = np.linalg.inv(eye + lin.ka), np.linalg.inv(eye + lin.kg)
+    g, w, vb, vk, tb, tk = matrix_error_sensitivities(dth, dv, dt, rel, t_a, t_g)
+    b_g = np.linalg.solve(tb, tk)                              # Bg per vec(dKg)
+    gi = np.linalg.inv(g)
+    return {"m_gg": (eye + lin.kg) @ b_g, "m_aa": (eye + lin.ka) @ gi @ w,
+            "m_ag": (eye + lin.ka) @ gi @ (vk - vb @ b_g)}
 
 
 def _differenced_cov(phi: np.ndarray, cov: np.ndarray,
@@ -215,7 +252,7 @@ class Smoother:
         self.partials: list[PartialEstimate] = []
         self._t0 = None
         # per interval: mean corrected [specific force, rate] and their rates of change
-        self._u = np.zeros((0, 12))
+        self._u = np.zeros((0, 93))
         self._split_cache: dict = {}
         self._static_cache: dict = {}
         self._chunk_lins: list[tuple[int, int, _Lin]] = []
@@ -399,7 +436,7 @@ class Smoother:
         if att_err is None and "rimu" in st:
             rimu = st["rimu"]
         else:
-            rimu = self._reference_imu(st["times"], st["ref_w"], att_err)
+            rimu = self._reference_imu(st, att_err)
             if att_err is None:
                 st["rimu"] = rimu
         out = {"we_b": we_b, "ac_b": ac_b, **rimu}
@@ -407,8 +444,7 @@ class Smoother:
             sp["earth"] = out
         return out
 
-    def _reference_imu(self, times: np.ndarray, ref_w: ReferenceNav,
-                       att_err: problem.AttitudeErrors | None = None) -> dict:
+    def _reference_imu(self, st: dict, att_err: problem.AttitudeErrors | None = None) -> dict:
         """The reference IMU preintegrated over exactly each interval between keyframe
         ``times``, as the MEMS would see it: pseudo-samples {'rimu_w', 'rimu_a', 'rimu_dt'}
         and 'rimu_ok' (it covers the interval without a gap); none without a reference
@@ -416,10 +452,13 @@ class Smoother:
         rimu = self._rimu.get()
         if rimu is None or not self.cfg.use_increments:
             return {}
+        times, ref_w = st["times"], st["ref_w"]
         dth_r, dv_r, dt_r, idx_r, ok = problem.reference_imu_for_mems(rimu, ref_w, self.meta,
                                                                       times, att_err)
         n_sub = max(1, min(self.cfg.imu_substeps, int(np.min(np.diff(idx_r)))))
         th_s, v_s, p_s, dt_s = interval_subdeltas(dth_r, dv_r, dt_r, idx_r, n_sub)
+        th_s, v_s, p_s = fx.coriolis_precompensated(th_s, v_s, p_s, dt_s,
+                                                    *self._earth_attitude(st, att_err))
         w, a, dt = fx.pseudo_samples(th_s, v_s, p_s, dt_s)
         return {"rimu_w": w, "rimu_a": a, "rimu_dt": dt, "rimu_ok": ok}
 
@@ -461,15 +500,33 @@ class Smoother:
         th_s, v_s, p_s, dt_s = interval_subdeltas(dth - we_b * dt[:, None],
                                                   dv - ac_b * dt[:, None], dt, rel, n_sub)
         phi, dvel, dpos, dtime = th_s[:, -1], v_s[:, -1], p_s[:, -1], dt_s.sum(axis=1)
+        th_s, v_s, p_s = fx.coriolis_precompensated(
+            th_s, v_s, p_s, dt_s, *self._earth_attitude(st, lin.att_err))
         w_sub, a_sub, dt_sub = fx.pseudo_samples(th_s, v_s, p_s, dt_s)
+        maps = _matrix_maps(dth, dv, dt, rel, lin)
         out.update({"phi": phi, "dvel": dvel, "dpos": dpos, "dt": dtime,
                     "w_sub": w_sub, "a_sub": a_sub, "dt_sub": dt_sub,
                     "u_g": theta_c / dtime[:, None], "u_a": vel_c / dtime[:, None],
+                    **maps,
                     "du_g": np.diff(w_ends, axis=0) / dtime[:, None],
                     "du_a": np.diff(f_ends, axis=0) / dtime[:, None],
                     "theta_c": theta_c, "vel_c": vel_c})
         self.timings["preintegration"] += time.perf_counter() - t_start
         return out
+
+    def _earth_attitude(self, st: dict, att_err: problem.AttitudeErrors | None):
+        """The MEMS attitude (body to ECEF), position and velocity (ECEF, m, m/s) at the
+        start keyframe of each interval that the Earth terms were computed with (the
+        reference's, or with ``att_err`` the estimate's, as in problem.earth_terms_in_body),
+        and the interval's gravity (ECEF, m/s^2)."""
+        refk = st["ref"]
+        rot = refk.rot_be[:-1]
+        if att_err is not None:
+            eps_n = np.stack([np.interp(st["times"][:-1], att_err.time_s, att_err.eps_n[:, j])
+                              for j in range(3)], axis=-1)
+            eps_e = np.einsum("kij,kj->ki", refk.c_ne[:-1], eps_n)
+            rot = np.array([gtsam.Rot3.Expmap(-e).matrix() for e in eps_e]) @ rot
+        return rot, refk.pos_e[:-1], refk.vel_e[:-1], refk.gravity_e[:-1]
 
     # --------------------------------------------------------------------------- factors
     def _factors(self, kf: Epochs, lo: int, hi: int, lin: _Lin, m: dict,
@@ -527,7 +584,7 @@ class Smoother:
             return 2.0 * dt / tau / max(1.0, tau / cfg.keyframe_dt_s)
 
         n_int = n_kf - 1
-        ivs = {k: m[k] for k in ("u_a", "u_g", "du_a", "du_g")}
+        ivs = {k: m[k] for k in _INTERVAL_KEYS}
         # the step from interval k-1 to k spans the mean of their lengths
         dtm = 0.5 * (m["dt"] + np.concatenate([m["dt"][:1], m["dt"][:-1]]))
         phi_a = np.exp(-pr.gm_a_accel[None, :] * dtm[:, None])
@@ -882,11 +939,12 @@ class Smoother:
             d_old = lin.drift[lo:hi] if lin.drift.shape[0] >= hi else np.zeros((hi - lo, 6))
             b, u = bias[lo:hi], self._u[lo:hi]
             t_a, t_g = np.eye(3) + lin.ka, np.eye(3) + lin.kg
+            m_aa, m_ag, m_gg = matrix_maps(u)
             out[lo:hi, :3] = (b[:, :3] @ t_a.T - (c[fx.SL_BA] - lin.ba)
-                              - u[:, 0:3] @ (ka - lin.ka).T
+                              - m_aa @ (ka - lin.ka).ravel() - m_ag @ (kg - lin.kg).ravel()
                               - (tau - lin.tau) * u[:, 6:9] @ t_a.T + d_old[:, :3])
             out[lo:hi, 3:] = (b[:, 3:] @ t_g.T - (c[fx.SL_BG] - lin.bg)
-                              - u[:, 3:6] @ (kg - lin.kg).T
+                              - m_gg @ (kg - lin.kg).ravel()
                               - (tau - lin.tau) * u[:, 9:12] @ t_g.T + d_old[:, 3:])
         return out
 
