@@ -9,9 +9,18 @@ import pytest
 
 from conftest import cached_simulation
 from memscal.cli.main import main
-from memscal.importers.csv_import import G0, export_csv
+from memscal.importers.csv_import import (
+    G0,
+    GNSS_FIELDS,
+    MEMS_FIELDS,
+    CsvUnits,
+    export_csv,
+    parse_mapping,
+    read_mems_gnss_csv,
+)
 from memscal.importers.i2nav import export_i2nav
 from memscal.io.reader import read_log
+from memscal.units import DEG
 
 
 @pytest.fixture(scope="module")
@@ -175,3 +184,113 @@ def test_csv_missing_column_is_named(tmp_path, drive, capsys):
     assert main(["import", "csv", str(mems), str(ref), "--out", str(tmp_path / "x.mcap"),
                  "--gyro-unit", "rad/s", "--accel-unit", "m/s"]) == 2
     assert "both must be rates" in capsys.readouterr().err
+
+
+_HEADER = "time,gx,gy,gz,ax,ay,az"
+
+
+def _gnss_csv(path, header, rows):
+    """A MEMS CSV (increments) with extra columns: rows of (time, extra text)."""
+    with open(path, "w") as f:
+        f.write(header + "\n")
+        for t, extra in rows:
+            f.write(f"{t!r},1e-5,0,0,0,0,-0.049,{extra}\n")
+
+
+def test_csv_gnss_columns_make_a_gnss_only_log(tmp_path, drive, capsys):
+    """MEMS increments and GNSS fixes in one table, no reference table: a log calibrated
+    against the GNSS alone; empty GNSS fields on the rows between fixes."""
+    m, g = drive.mems, drive.gnss
+    row = np.searchsorted(m.time_s, g.time_s)
+    on_row = (row < len(m)) & (m.time_s[np.minimum(row, len(m) - 1)] == g.time_s)
+    assert on_row.sum() == len(g) - 1              # the fix at t = 0 is before the MEMS
+    fix_at = dict(zip(row[on_row].tolist(), np.flatnonzero(on_row).tolist(), strict=True))
+    path = tmp_path / "mems_gnss.csv"
+    with open(path, "w") as f:
+        f.write(",".join(MEMS_FIELDS + GNSS_FIELDS) + "\n")
+        for k in range(len(m)):
+            values = [m.time_s[k], *m.dtheta_rad[k], *m.dvel_m_s[k]]
+            j = fix_at.get(k)
+            gnss = [""] * 12 if j is None else [repr(float(x)) for x in (
+                g.lat_rad[j] / DEG, g.lon_rad[j] / DEG, g.height_m[j], *g.pos_sigma_m[j],
+                *g.vel_ned_m_s[j], *g.vel_sigma_m_s[j])]
+            f.write(",".join([*(repr(float(v)) for v in values), *gnss]) + "\n")
+    out = tmp_path / "gnss.mcap"
+    code = main(["import", "csv", str(path), "--out", str(out), "--gyro-unit", "rad",
+                 "--accel-unit", "m/s", "--mems-rate-hz", "200"])
+    text = capsys.readouterr().out
+    assert code == 0, text
+    assert "reference  gnss" in text
+    log = read_log(out)
+    assert log.reference is None
+    np.testing.assert_array_equal(log.mems.dtheta_rad, m.dtheta_rad)
+    got, sel = log.gnss, np.flatnonzero(on_row)
+    np.testing.assert_array_equal(got.time_s, g.time_s[sel])
+    np.testing.assert_allclose(got.lat_rad, g.lat_rad[sel], rtol=0, atol=1e-15)  # via deg
+    np.testing.assert_allclose(got.lon_rad, g.lon_rad[sel], rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(got.height_m, g.height_m[sel])
+    np.testing.assert_array_equal(got.pos_sigma_m, g.pos_sigma_m[sel])   # up stored as down
+    np.testing.assert_array_equal(got.vel_ned_m_s, g.vel_ned_m_s[sel])
+    np.testing.assert_array_equal(got.vel_sigma_m_s, g.vel_sigma_m_s[sel])
+    assert log.metadata.gnss_rate_hz == 5.0
+
+
+def test_csv_gnss_mapping_units_and_missing_velocity(tmp_path):
+    """Own column names, lat/lon in rad, NED velocity as given (north 4, east 3, down -0.5
+    m/s), a fix without velocity (NaN, and then no velocity sigmas); no sigma columns."""
+    path = tmp_path / "m.csv"
+    lat, lon = math.radians(55.75), math.radians(37.6)
+    _gnss_csv(path, _HEADER + ",lat_rad,lon_rad,h,vn,ve,vd,svn,sve,svd", [
+        (0.005, f"{lat!r},{lon!r},150.5,4,3,-0.5,0.1,0.2,0.3"), (0.010, ",,,,,,,,"),
+        (0.015, f"{lat!r},{lon!r},151.0,,,,,,"), (0.020, ",,,,,,,,")])
+    mapping = parse_mapping("gnss_lat=lat_rad,gnss_lon=lon_rad,gnss_height=h,gnss_vn=vn,"
+                            "gnss_ve=ve,gnss_vd=vd,gnss_sd_vn=svn,gnss_sd_ve=sve,gnss_sd_vd=svd")
+    mems, g = read_mems_gnss_csv(path, mapping, CsvUnits(gyro="rad", accel="m/s",
+                                                         angle="rad"))
+    assert len(mems) == 4 and len(g) == 2
+    np.testing.assert_array_equal(g.time_s, [0.005, 0.015])
+    np.testing.assert_array_equal(g.lat_rad, [lat, lat])
+    np.testing.assert_array_equal(g.height_m, [150.5, 151.0])
+    np.testing.assert_array_equal(g.vel_ned_m_s[0], [4.0, 3.0, -0.5])
+    assert np.all(np.isnan(g.vel_ned_m_s[1]))
+    assert g.pos_sigma_m is None and g.vel_sigma_m_s is None
+    # MEMS columns alone: no GNSS
+    plain = tmp_path / "plain.csv"
+    _gnss_csv(plain, _HEADER + ",temperature", [(0.005, "20"), (0.010, "20")])
+    assert read_mems_gnss_csv(plain, None, CsvUnits(gyro="rad", accel="m/s"))[1] is None
+
+
+@pytest.mark.parametrize("header,rows,message", [
+    # not a number: file, line and column
+    (",gnss_lat,gnss_lon,gnss_height", [(0.005, "55.7,37.6,150"), (0.01, "55.7,abc,150")],
+     "line 3, column 'gnss_lon': 'abc' is not a number"),
+    # a set's column missing
+    (",gnss_lat,gnss_lon,gnss_height,gnss_vn,gnss_ve", [(0.005, "55.7,37.6,150,1,2")],
+     "no column 'gnss_vd' for field 'gnss_vd': the fields gnss_vn, gnss_ve, gnss_vd go "
+     "together"),
+    (",gnss_lat,gnss_lon", [(0.005, "55.7,37.6")], "no column 'gnss_height'"),
+    (",gnss_vn,gnss_ve,gnss_vd", [(0.005, "1,2,3")], "GNSS columns without the position"),
+    # a row with part of a set
+    (",gnss_lat,gnss_lon,gnss_height", [(0.005, "55.7,37.6,150"), (0.01, "55.7,,150")],
+     "line 3, column 'gnss_lon': empty where the other fields of its set have values"),
+    (",gnss_lat,gnss_lon,gnss_height,gnss_sd_n,gnss_sd_e,gnss_sd_u",
+     [(0.005, "55.7,37.6,150,,,")], "line 2, column 'gnss_sd_n': empty on a GNSS fix"),
+    (",gnss_lat,gnss_lon,gnss_height,gnss_vn,gnss_ve,gnss_vd",
+     [(0.005, "55.7,37.6,150,,,"), (0.01, ",,,1,2,3")],
+     "line 3, column 'gnss_vn': a GNSS value on a row without a fix"),
+    # an empty MEMS field
+    (",gnss_lat,gnss_lon,gnss_height", [(0.005, ",,"), ("", "55.7,37.6,150")],
+     "line 3, column 'time': no value"),
+    # no GNSS and no reference table
+    (",temperature", [(0.005, "20"), (0.01, "20")], "needs something to calibrate against"),
+])
+def test_csv_bad_gnss_columns_are_clear_errors(tmp_path, capsys, header, rows, message):
+    path = tmp_path / "bad.csv"
+    with open(path, "w") as f:
+        f.write(_HEADER + header + "\n")
+        for t, extra in rows:
+            f.write(f"{t},1e-5,0,0,0,0,-0.049,{extra}\n")
+    assert main(["import", "csv", str(path), "--out", str(tmp_path / "x.mcap"),
+                 "--gyro-unit", "rad", "--accel-unit", "m/s"]) == 2
+    err = capsys.readouterr().err
+    assert message in err and str(path) in err and "Traceback" not in err, err

@@ -2,9 +2,9 @@
 calibration log, then validate it (as ``memscal inspect``).
 
 Formats (docs/import.md): ``ros2`` (a ROS 2 MCAP bag, topics chosen by flags), ``i2nav``
-(KF-GINS/OB_GINS IMU text + .nav truth [+ GNSS file]), ``csv`` (MEMS table + reference table
-with a column mapping and units). Exit status: 0 usable log, 1 log written with errors found
-by validation, 2 bad input or a fatal validation finding.
+(KF-GINS/OB_GINS IMU text + .nav truth [+ GNSS file]), ``csv`` (MEMS table with optional
+GNSS columns [+ reference table], with a column mapping and units). Exit status: 0 usable
+log, 1 log written with errors found by validation, 2 bad input or a fatal validation finding.
 
 Also defines the metadata options shared with ``memscal record``:
 add_metadata_options(parser), metadata_kwargs(args).
@@ -27,14 +27,20 @@ converting units and frames (ROS ENU/FLU -> NED/FRD), then check it like `memsca
 
   ros2   BAG.mcap: --mems-topic (sensor_msgs/Imu), reference from --reference-fix-topic
          (NavSatFix) and --reference-attitude-topic (Odometry or Imu); optional
-         --reference-imu-topic, --gnss-topic. --list-topics shows what the bag holds.
+         --reference-imu-topic, --gnss-topic (NavSatFix) with --gnss-velocity-topic
+         (TwistStamped or TwistWithCovarianceStamped in ENU, or Odometry). With GNSS and no
+         reference the log is calibrated against the GNSS alone. --list-topics shows what
+         the bag holds.
   i2nav  IMU.txt [--nav NAV.nav] [--gnss GNSS.pos] (or IMU.txt NAV.nav [GNSS.pos]):
          KF-GINS/OB_GINS text (IMU: GPS s, dtheta rad, dvel m/s [, odometer]; .nav: week, s,
          lat, lon deg, h, vn ve vd, roll pitch yaw deg; GNSS: s, lat, lon deg, h, sdN sdE
          sdU m). With GNSS and no .nav the log is calibrated against the GNSS alone.
-  csv    MEMS.csv REFERENCE.csv with a header row; --mems-columns/--reference-columns map
+  csv    MEMS.csv [REFERENCE.csv] with a header row; --mems-columns/--reference-columns map
          fields to column names (time,gx,gy,gz,ax,ay,az / time,lat,lon,height,vn,ve,vd,roll,
-         pitch,yaw); units by --time-unit, --gyro-unit, --accel-unit, --angle-unit.
+         pitch,yaw); units by --time-unit, --gyro-unit, --accel-unit, --angle-unit. GNSS
+         fixes in MEMS.csv: gnss_lat,gnss_lon,gnss_height [gnss_sd_n,gnss_sd_e,gnss_sd_u]
+         [gnss_vn,gnss_ve,gnss_vd [gnss_sd_vn,gnss_sd_ve,gnss_sd_vd]], empty on rows without
+         a fix; without REFERENCE.csv the log is calibrated against them alone.
 
 Rates not given are measured from the data. With a reference IMU, --estimate-offset stores
 the MEMS-to-reference time offset (angular-rate cross-correlation) in the metadata.
@@ -93,6 +99,10 @@ def register(subparsers) -> None:
                    help="reference attitude (nav_msgs/Odometry: also its velocity; or Imu)")
     r.add_argument("--reference-imu-topic", help="reference IMU (sensor_msgs/msg/Imu, FLU)")
     r.add_argument("--gnss-topic", help="GNSS fixes (sensor_msgs/msg/NavSatFix)")
+    r.add_argument("--gnss-velocity-topic",
+                   help="GNSS velocity (geometry_msgs/msg/TwistStamped or "
+                        "TwistWithCovarianceStamped, ENU; or nav_msgs/msg/Odometry), matched "
+                        "to the fixes by time")
     r.add_argument("--time-source", choices=("header", "log"), default="header",
                    help="message time: header.stamp (default) or the MCAP log time")
     n = p.add_argument_group("i2nav")
@@ -101,7 +111,8 @@ def register(subparsers) -> None:
                    help="GNSS positions (t lat lon h sdN sdE sdU); without --nav the log is "
                         "calibrated against them alone")
     c = p.add_argument_group("csv")
-    c.add_argument("--mems-columns", metavar="MAP", help="e.g. time=t,gx=wx,gy=wy,... ")
+    c.add_argument("--mems-columns", metavar="MAP",
+                   help="e.g. time=t,gx=wx,gy=wy,... (also the gnss_* fields)")
     c.add_argument("--reference-columns", metavar="MAP", help="e.g. time=t,lat=latitude,...")
     c.add_argument("--time-unit", default="s", help="s, ms, us or ns (default s)")
     c.add_argument("--gyro-unit", default="rad/s",
@@ -128,7 +139,7 @@ def _read_ros2(args, progress) -> dict:
         raise MemscalError("import ros2 needs --mems-topic (see --list-topics)")
     topics = Ros2Topics(args.mems_topic, args.reference_fix_topic, args.reference_attitude_topic,
                         args.reference_imu_topic, args.gnss_topic, args.mems_frame,
-                        args.time_source)
+                        args.time_source, args.gnss_velocity_topic)
     parts = import_ros2(bag, topics, args.mems_rate_hz, args.reference_imu_rate_hz, progress)
     if parts["reference"] is None and parts["gnss"] is None:
         raise MemscalError("import ros2 needs something to calibrate against: a reference "
@@ -164,15 +175,21 @@ def _read_i2nav(args, progress) -> dict:
 
 def _read_csv(args, progress) -> dict:
     from memscal.importers import csv_import as C
-    files = _inputs(args, 2, 2, "MEMS.csv REFERENCE.csv")
+    files = _inputs(args, 1, 2, "MEMS.csv [REFERENCE.csv]")
     units = C.CsvUnits(args.time_unit, args.gyro_unit, args.accel_unit, args.angle_unit,
                        args.mems_axes)
     progress("read MEMS", 0.0)
-    mems = C.read_mems_csv(files[0], C.parse_mapping(args.mems_columns), units)
-    progress("read reference", 0.7)
-    ref = C.read_reference_csv(files[1], C.parse_mapping(args.reference_columns), units)
+    mems, gnss = C.read_mems_gnss_csv(files[0], C.parse_mapping(args.mems_columns), units)
+    ref = None
+    if len(files) == 2:
+        progress("read reference", 0.7)
+        ref = C.read_reference_csv(files[1], C.parse_mapping(args.reference_columns), units)
+    elif gnss is None:
+        raise MemscalError(f"import csv needs something to calibrate against: a "
+                           f"REFERENCE.csv, or GNSS columns ({', '.join(C.GNSS_FIELDS[:3])}) "
+                           f"in {files[0]}")
     progress("read", 1.0)
-    return {"mems": mems, "reference": ref, "reference_imu": None, "gnss": None,
+    return {"mems": mems, "reference": ref, "reference_imu": None, "gnss": gnss,
             "time_base": args.time_base or "gps", "source": f"csv {' '.join(files)}"}
 
 

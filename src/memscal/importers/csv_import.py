@@ -7,14 +7,23 @@ Reference table fields: ``time``, ``lat lon`` (geodetic), ``height`` (ellipsoida
 A mapping ``field=column`` (comma separated, e.g. ``time=t,gx=wx,gy=wy,...``) names the
 file's columns; fields not mapped are looked up by their own name.
 
+GNSS fixes ride in the MEMS table, on the rows of the samples at their times (GNSS_SETS):
+``gnss_lat gnss_lon`` (geodetic, the angle unit), ``gnss_height`` (ellipsoidal, m), optional
+``gnss_sd_n gnss_sd_e gnss_sd_u`` (1-sigma north, east, up, m; up is stored as down),
+optional ``gnss_vn gnss_ve gnss_vd`` (NED velocity, m/s) with optional ``gnss_sd_vn
+gnss_sd_ve gnss_sd_vd`` (1-sigma, m/s). A set's fields go together; a row with
+``gnss_lat`` empty is not a fix and has no GNSS values; a fix has all its set's values but
+the velocity, which may be empty (NaN in the log; its sigmas are then dropped). Empty fields
+are allowed only there: the MEMS fields need a value on every row.
+
 Units are options (CsvUnits): time in s, ms, us or ns; rates in rad/s or deg/s, or
 increments in rad or deg; specific force in m/s^2 or g, or increments in m/s; angles and
 latitude/longitude in rad or deg. ``mems_axes`` maps the file's sensor axes to FRD (e.g.
 ``x,-y,-z`` for FLU data). Rates are stored as increments ``rate * dt`` with ``dt`` the time
 since the previous sample (the first sample uses the median period).
 
-Public names: CsvUnits, read_mems_csv, read_reference_csv, export_csv, parse_mapping,
-MEMS_FIELDS, REFERENCE_FIELDS
+Public names: CsvUnits, read_mems_csv, read_mems_gnss_csv, read_reference_csv, export_csv,
+parse_mapping, MEMS_FIELDS, REFERENCE_FIELDS, GNSS_SETS, GNSS_FIELDS
 """
 
 from __future__ import annotations
@@ -25,7 +34,7 @@ import numpy as np
 
 from memscal.errors import MemscalError
 from memscal.importers.text import read_table, write_table
-from memscal.io.records import CalibrationLog, ImuSamples, ReferenceNav
+from memscal.io.records import CalibrationLog, GnssFixes, ImuSamples, ReferenceNav
 from memscal.nav.transform import euler_to_quat, quat_to_euler
 from memscal.protocols.base import parse_axes
 from memscal.units import DEG, G0
@@ -33,6 +42,10 @@ from memscal.units import DEG, G0
 MEMS_FIELDS = ("time", "gx", "gy", "gz", "ax", "ay", "az")
 MEMS_OPTIONAL = ("temperature", "counter")
 REFERENCE_FIELDS = ("time", "lat", "lon", "height", "vn", "ve", "vd", "roll", "pitch", "yaw")
+#: GNSS fields in the MEMS table: position, its sigmas, velocity, its sigmas
+GNSS_SETS = (("gnss_lat", "gnss_lon", "gnss_height"), ("gnss_sd_n", "gnss_sd_e", "gnss_sd_u"),
+             ("gnss_vn", "gnss_ve", "gnss_vd"), ("gnss_sd_vn", "gnss_sd_ve", "gnss_sd_vd"))
+GNSS_FIELDS = tuple(f for fields in GNSS_SETS for f in fields)
 TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
 GYRO_UNITS = {"rad/s": (1.0, True), "deg/s": (DEG, True), "rad": (1.0, False),
               "deg": (DEG, False)}
@@ -89,12 +102,147 @@ def _columns(path, names: list[str], mapping: dict[str, str], fields, optional=(
     return index
 
 
+def _read_csv(path, min_cols: int, what: str) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """(column names, float64 (N, C) with NaN for empty fields, file line of each row), as
+    read_table with a header, but errors on a value name its column."""
+    names: list[str] | None = None
+    blocks: list[tuple[np.ndarray, np.ndarray]] = []   # (values, line numbers)
+    rows: list[list[float]] = []
+    lines: list[int] = []
+    width = sep = None
+    try:
+        f = open(path, encoding="utf-8", errors="replace")
+    except FileNotFoundError:
+        raise MemscalError(f"{path}: {what} file not found") from None
+    except OSError as exc:
+        raise MemscalError(f"{path}: cannot read {what}: {exc.strerror}") from None
+    with f:
+        for lineno, line in enumerate(f, 1):
+            text = line.strip()
+            if not text or text[0] in "#%":
+                continue
+            if sep is None:
+                sep = "," if "," in text else None
+            fields = text.split(sep)
+            if names is None:
+                names = [x.strip() for x in fields]
+                continue
+            try:
+                values = [float(x) for x in fields]
+            except ValueError:                      # empty fields, or not a number
+                values = _parse_fields(path, lineno, fields, names, what)
+            if width is None:
+                if len(values) < min_cols:
+                    raise MemscalError(f"{path}, line {lineno}: {len(values)} columns, a "
+                                       f"{what} line has at least {min_cols}")
+                width = len(values)
+            elif len(values) != width:
+                raise MemscalError(f"{path}, line {lineno}: {len(values)} columns where the "
+                                   f"lines before have {width}")
+            rows.append(values)
+            lines.append(lineno)
+            if len(rows) == 65536:
+                blocks.append((np.array(rows, dtype=np.float64), np.array(lines)))
+                rows, lines = [], []
+    if rows:
+        blocks.append((np.array(rows, dtype=np.float64), np.array(lines)))
+    if not blocks:
+        raise MemscalError(f"{path}: no data lines ({what})")
+    return (names, np.concatenate([b[0] for b in blocks]),
+            np.concatenate([b[1] for b in blocks]))
+
+
+def _name(names: list[str], j: int) -> str:
+    return repr(names[j]) if j < len(names) else str(j + 1)
+
+
+def _parse_fields(path, lineno: int, fields: list[str], names: list[str], what: str):
+    out = []
+    for j, x in enumerate(fields):
+        x = x.strip()
+        try:
+            out.append(float(x) if x else np.nan)
+        except ValueError:
+            raise MemscalError(f"{path}, line {lineno}, column {_name(names, j)}: {x!r} is not "
+                               f"a number ({what})") from None
+    return out
+
+
+def _cell_error(path, names, lines, k: int, j: int, text: str) -> MemscalError:
+    return MemscalError(f"{path}, line {lines[k]}, column {_name(names, j)}: {text}")
+
+
+def _gnss(path, names, a, lines, idx, mapping, t, units: CsvUnits) -> GnssFixes | None:
+    """The GNSS fixes of a MEMS table (see the module docstring), or None without them."""
+    for f in GNSS_FIELDS:
+        if f in mapping and f not in idx:
+            raise MemscalError(f"{path}: no column {mapping[f]!r} for field {f!r} (columns: "
+                               f"{', '.join(names)})")
+    have = [all(f in idx for f in fields) for fields in GNSS_SETS]
+    for fields in GNSS_SETS:
+        if any(f in idx for f in fields) and not all(f in idx for f in fields):
+            miss = next(f for f in fields if f not in idx)
+            raise MemscalError(f"{path}: no column {mapping.get(miss, miss)!r} for field "
+                               f"{miss!r}: the fields {', '.join(fields)} go together "
+                               f"(columns: {', '.join(names)})")
+    if not have[0]:
+        if any(have):
+            raise MemscalError(f"{path}: GNSS columns without the position fields "
+                               f"{', '.join(GNSS_SETS[0])}")
+        return None
+    if have[3] and not have[2]:
+        raise MemscalError(f"{path}: GNSS velocity sigmas without the velocity fields "
+                           f"{', '.join(GNSS_SETS[2])}")
+    cols = {i: [idx[f] for f in fields] for i, fields in enumerate(GNSS_SETS) if have[i]}
+    vals = {i: a[:, c] for i, c in cols.items()}
+    given = {i: ~np.isnan(v) for i, v in vals.items()}       # (N, 3) bool per set
+    fix = given[0][:, 0]
+    with_vel = given[2].all(axis=1) if 2 in given else np.zeros_like(fix)
+    for i, g in given.items():
+        some, every = g.any(axis=1), g.all(axis=1)
+        # (rows in error, name the first given (True) or first empty (False) cell, message)
+        checks = [(some & ~every, False, "empty where the other fields of its set have "
+                   "values"),
+                  (some & ~fix, True, "a GNSS value on a row without a fix (gnss_lat empty)")]
+        if i == 1:
+            checks.append((fix & ~every, False, "empty on a GNSS fix"))
+        if i == 3:
+            checks += [(with_vel & ~every, False, "empty on a GNSS fix with a velocity"),
+                       (some & ~with_vel, True, "a velocity sigma without a velocity")]
+        for bad, name_given, text in checks:
+            if bad.any():
+                k = int(np.argmax(bad))
+                j = cols[i][int(np.argmax(g[k] == name_given))]
+                raise _cell_error(path, names, lines, k, j, text)
+    if not fix.any():
+        return None
+    ang = ANGLE_UNITS[units.angle]
+    p = vals[0][fix]
+    sd = vals[1][fix] if 1 in vals else None             # the up sigma stands for down
+    vel = vals[2][fix] if with_vel[fix].any() else None  # NaN on fixes without one
+    vsd = vals[3][fix] if 3 in vals and with_vel[fix].all() else None
+    return GnssFixes(t[fix], p[:, 0] * ang, p[:, 1] * ang, p[:, 2], sd, vel, vsd)
+
+
 def read_mems_csv(path, mapping: dict[str, str] | None = None,
                   units: CsvUnits | None = None) -> ImuSamples:
     """A MEMS table -> ImuSamples (FRD increments)."""
+    return read_mems_gnss_csv(path, mapping, units)[0]
+
+
+def read_mems_gnss_csv(path, mapping: dict[str, str] | None = None,
+                       units: CsvUnits | None = None) -> tuple[ImuSamples, GnssFixes | None]:
+    """A MEMS table -> (ImuSamples (FRD increments), its GNSS fixes or None)."""
     units = units or CsvUnits()
-    names, a = read_table(path, 7, header=True, what="MEMS CSV")
-    idx = _columns(path, names, mapping or {}, MEMS_FIELDS, MEMS_OPTIONAL)
+    mapping = mapping or {}
+    names, a, lines = _read_csv(path, 7, "MEMS CSV")
+    idx = _columns(path, names, mapping, MEMS_FIELDS, MEMS_OPTIONAL + GNSS_FIELDS)
+    for f in (*MEMS_FIELDS, *MEMS_OPTIONAL):
+        empty = np.isnan(a[:, idx[f]]) if f in idx else None
+        if empty is not None and empty.any():
+            k = int(np.argmax(empty))
+            raise _cell_error(path, names, lines, k, idx[f], f"no value (MEMS field {f!r} "
+                              "needs one on every row)")
     t = a[:, idx["time"]] * TIME_UNITS[units.time]
     axes = parse_axes(units.mems_axes)
     gscale, is_rate = GYRO_UNITS[units.gyro]
@@ -111,7 +259,8 @@ def read_mems_csv(path, mapping: dict[str, str] | None = None,
         gyro, accel = gyro * dt[:, None], accel * dt[:, None]
     temp = a[:, idx["temperature"]] if "temperature" in idx else None
     counter = a[:, idx["counter"]].astype(np.int64) % 2**32 if "counter" in idx else None
-    return ImuSamples(t, gyro, accel, temp, counter)
+    return (ImuSamples(t, gyro, accel, temp, counter),
+            _gnss(path, names, a, lines, idx, mapping, t, units))
 
 
 def read_reference_csv(path, mapping: dict[str, str] | None = None,
