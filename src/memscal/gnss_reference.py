@@ -85,24 +85,35 @@ def with_gnss_reference(log: CalibrationLog, estimate_offset: bool = True,
     c_mount = transform.euler_to_dcm(*meta.mounting_rpy_rad)       # MEMS -> vehicle
     arm_b = -(c_mount.T @ meta.lever_arm_m)          # the antenna from the MEMS, MEMS axes
     try:
-        if estimate_offset:
+        vm = None
+        # with a vehicle, twice where its mounting turns the lever arm: the offset search
+        # and the alignment both carry the arm's velocity (a 180 deg error: 50 ms off)
+        for _ in range(2 if vehicle is not None else 1):
+            offset = declared or 0.0
+            coarse, coarse_sigma, applied = None, None, False
+            if estimate_offset:
+                mems = ImuSamples(log.mems.time_s + offset, log.mems.dtheta_rad,
+                                  log.mems.dvel_m_s)
+                found = gnss_alignment.estimate_time_offset(mems, gnss, arm_b)
+                if found is not None:
+                    coarse, coarse_sigma = found
+                    applied = coarse_sigma <= COARSE_MAX_SIGMA_S
+                    offset += coarse if applied else 0.0
             mems = ImuSamples(log.mems.time_s + offset, log.mems.dtheta_rad,
                               log.mems.dvel_m_s)
-            found = gnss_alignment.estimate_time_offset(mems, gnss, arm_b)
-            if found is not None:
-                coarse, coarse_sigma = found
-                applied = coarse_sigma <= COARSE_MAX_SIGMA_S
-                offset += coarse if applied else 0.0
-        mems = ImuSamples(log.mems.time_s + offset, log.mems.dtheta_rad, log.mems.dvel_m_s)
-        al = gnss_alignment.align(mems, gnss, arm_b)
-        vm = None
-        if vehicle is not None:
+            al = gnss_alignment.align(mems, gnss, arm_b)
+            if vehicle is None:
+                break
             vm, c_new = _vehicle_mounting(al, gnss, meta)
-            if vm is not None and vm["change_from_declared_deg"] > 1.0 and np.any(arm_b):
-                arm_b = -(c_new.T @ meta.lever_arm_m)
-                al = gnss_alignment.align(mems, gnss, arm_b)
-            if vm is not None:
-                c_mount = c_new
+            if vm is None:
+                break
+            # the arm's direction in MEMS axes moved by more than 2 cm: search again
+            moved = not np.allclose(c_new.T @ meta.lever_arm_m, c_mount.T @ meta.lever_arm_m,
+                                    atol=0.02)
+            c_mount = c_new
+            if not moved:
+                break
+            arm_b = -(c_mount.T @ meta.lever_arm_m)
     except ValueError as exc:
         raise MemscalError(f"GNSS-only calibration: {exc}") from None
     keep = np.isin(gnss.time_s, al.time_s)

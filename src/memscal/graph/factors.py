@@ -25,8 +25,9 @@ JacobianFactor in a LinearContainerFactor. The paper's increment observations
 Public names: X, V, B, C_KEY, RB_KEY, M_KEY, CAL_DIM, C_DIM, CAL_NAMES, C_NAMES, SL_TAU,
 pseudo_samples, imu_factor, drift_factors, reference_imu_factor, whitening,
 reference_bias_prior, pose_prior, reference_pose_gm_factor, reference_velocity_gm_factor,
-velocity_prior, relative_pose_factor, velocity_change_factor, calibration_prior, linear, S,
-standstill_pose_factor, standstill_velocity_factor, nonholonomic_factor.
+velocity_prior, relative_pose_factor, lever_arm_position, velocity_change_factor,
+calibration_prior, linear, S, standstill_pose_factor, standstill_velocity_factor,
+nonholonomic_factor.
 """
 
 from __future__ import annotations
@@ -345,10 +346,26 @@ def whitening(cov: np.ndarray) -> np.ndarray:
     return np.linalg.inv(np.linalg.cholesky(cov))
 
 
+def lever_arm_position(xhat: gtsam.Pose3, rot, pos, arm_b):
+    """The MEMS position that a reference position says at attitude ``xhat`` and its
+    derivative by the attitude: the data ``pos`` (ECEF, m) were moved to the MEMS with the
+    reference's attitude ``rot`` (MEMS body to ECEF) over ``arm_b`` (the MEMS relative to
+    the reference point, MEMS axes, m); at R = R^ Exp(dtheta) the arm points along
+    R arm_b = R^ arm_b - R^ [arm_b x] dtheta. Returns (position, d position / d dtheta);
+    with arm_b None, (pos, 0). Against GNSS alone the reference attitude is the alignment's
+    (0.1-1 deg off): taken as the arm's direction it tilted the solution's roll through the
+    antenna positions (0.7 deg, 5 sigma, on a 1-h drive with a 1-m arm)."""
+    if arm_b is None:
+        return np.asarray(pos, float), np.zeros((3, 3))
+    r = xhat.rotation().matrix()
+    arm_b = np.asarray(arm_b, float)
+    return np.asarray(pos, float) + (r - rot) @ arm_b, -r @ skew(arm_b)
+
+
 def reference_pose_gm_factor(k: int, xhat_i: gtsam.Pose3, xhat_j: gtsam.Pose3, rot_i, pos_i,
                              rot_j, pos_j, phi_att: float, phi_pos: float, w_att_e, w_pos_e,
                              use_attitude: bool = True, use_position: bool = True,
-                             k_next: int | None = None):
+                             k_next: int | None = None, arm_b=None):
     """Reference attitude and position from keyframe k to k_next (default k+1; later across
     a reference outage) with first-order Gauss-Markov reference errors, decorrelated by
     differencing (Bryson and Henrikson 1968): with
@@ -370,12 +387,16 @@ def reference_pose_gm_factor(k: int, xhat_i: gtsam.Pose3, xhat_j: gtsam.Pose3, r
         b.append(-w_att_e @ (e_j - phi_att * e_i))
     if use_position:
         p_i, p_j = xhat_i.translation(), xhat_j.translation()
+        data_i, d_i = lever_arm_position(xhat_i, rot_i, pos_i, arm_b)
+        data_j, d_j = lever_arm_position(xhat_j, rot_j, pos_j, arm_b)
         blk_i, blk_j = np.zeros((3, 6)), np.zeros((3, 6))
+        blk_i[:, :3] = -phi_pos * w_pos_e @ d_i
         blk_i[:, 3:] = phi_pos * w_pos_e @ r_i
+        blk_j[:, :3] = w_pos_e @ d_j
         blk_j[:, 3:] = -w_pos_e @ r_j
         a_i.append(blk_i)
         a_j.append(blk_j)
-        b.append(-w_pos_e @ ((pos_j - p_j) - phi_pos * (pos_i - p_i)))
+        b.append(-w_pos_e @ ((data_j - p_j) - phi_pos * (data_i - p_i)))
     n = 3 * len(b)
     kn = k + 1 if k_next is None else k_next
     jf = gtsam.JacobianFactor(X(k), np.vstack(a_i), X(kn), np.vstack(a_j), np.concatenate(b),
@@ -387,14 +408,29 @@ def reference_pose_gm_factor(k: int, xhat_i: gtsam.Pose3, xhat_j: gtsam.Pose3, r
 
 
 def reference_velocity_gm_factor(k: int, vel_i, vel_j, phi_vel: float, w_vel_e,
-                                 k_next: int | None = None):
+                                 k_next: int | None = None, arm_velocity=None):
     """Reference velocity with Gauss-Markov errors, differenced: with nu = v_ref - V,
     ``nu_j - phi nu_i`` is white (ECEF, whitening ``w_vel_e``); exactly linear in V(k),
-    V(k_next) (default k+1)."""
+    V(k_next) (default k+1). ``arm_velocity`` (xhat_j, rot_j, omega x arm_b in MEMS axes)
+    for an absolute factor (phi ~ 0, a white reference such as GNSS): the lever arm's
+    velocity turned with the attitude of X(k_next) as lever_arm_position turns the arm."""
     w = w_vel_e
-    return linear((V(k), phi_vel * w), (V(k + 1 if k_next is None else k_next), -w),
-                  rhs=-w @ (np.asarray(vel_j) - phi_vel * np.asarray(vel_i)),
-                  sigmas=np.ones(3))
+    kn = k + 1 if k_next is None else k_next
+    if arm_velocity is None or phi_vel > 1e-9:
+        return linear((V(k), phi_vel * w), (V(kn), -w),
+                      rhs=-w @ (np.asarray(vel_j) - phi_vel * np.asarray(vel_i)),
+                      sigmas=np.ones(3))
+    xhat, rot, wxl = arm_velocity
+    data, d_rot = lever_arm_position(xhat, rot, vel_j, wxl)
+    a_x = np.zeros((3, 6))
+    a_x[:, :3] = w @ d_rot
+    zero_point([(V(kn), 3)])
+    lin = gtsam.Values()
+    lin.insert(X(kn), xhat)
+    lin.insert(V(kn), np.zeros(3))
+    jf = gtsam.JacobianFactor(X(kn), a_x, V(kn), -w, -w @ data,
+                              gtsam.noiseModel.Unit.Create(3))
+    return gtsam.LinearContainerFactor(jf, lin)
 
 
 def EA(k: int) -> int:
@@ -413,7 +449,7 @@ def EV(k: int) -> int:
 
 
 def reference_pose_observation(k: int, xhat: gtsam.Pose3, rot, pos, w_att_e, w_pos_e,
-                               use_attitude: bool, use_position: bool):
+                               use_attitude: bool, use_position: bool, arm_b=None):
     """Reference attitude and position at keyframe k whose errors are a Gauss-Markov part
     (the variables EA(k), EP(k)) plus white noise (whitening w_att_e, w_pos_e, ECEF):
     ``Log(R_ref R^T) - EA(k)`` and ``p_ref - p - EP(k)`` are white. Linearized at xhat as
@@ -429,12 +465,14 @@ def reference_pose_observation(k: int, xhat: gtsam.Pose3, rot, pos, w_att_e, w_p
         a_p.append(np.zeros((3, 3)))
         b.append(-w_att_e @ e)
     if use_position:
+        data, d_rot = lever_arm_position(xhat, rot, pos, arm_b)
         blk = np.zeros((3, 6))
+        blk[:, :3] = w_pos_e @ d_rot
         blk[:, 3:] = -w_pos_e @ r
         a_x.append(blk)
         a_e.append(np.zeros((3, 3)))
         a_p.append(-w_pos_e)
-        b.append(-w_pos_e @ (np.asarray(pos) - xhat.translation()))
+        b.append(-w_pos_e @ (data - xhat.translation()))
     n = 3 * len(b)
     lin = gtsam.Values()
     lin.insert(X(k), xhat)

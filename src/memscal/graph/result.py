@@ -179,7 +179,7 @@ class CalibrationResult:
             "covariance": cov[:fx.CAL_DIM, :fx.CAL_DIM].tolist(),
             "covariance_order": list(fx.CAL_NAMES),
         }
-        report["diagnostics"] = _diagnostics(smoother, m, c, prior_mean, prior_sigma)
+        report["diagnostics"] = _diagnostics(smoother, m, c, prior_mean, prior_sigma, est)
         notes = list(report["timing"]["warnings"])
         rm = report["reference_model"] or {}
         if rm.get("adapted") and not rm.get("converged", True):
@@ -225,12 +225,19 @@ def _standstill_report(smoother, graph, est) -> dict:
                     "more than that: calibrate again without --standstill"}
 
 
-def lever_arm_fit(meta, m: dict) -> dict | None:
+def lever_arm_fit(meta, m: dict, est=None) -> dict | None:
     """memscal.diagnose.lever_arm_error on a pass's measurements ``m``, with the error and
     its covariance also in reference body axes (``error_reference_axes_m``,
-    ``covariance_reference_axes_m2``)."""
+    ``covariance_reference_axes_m2``). Against GNSS alone (the reference attitude a stand-in
+    from the alignment, 0.1-1 deg off) the MEMS velocity changes are turned with the
+    solution's attitudes ``est`` instead: the stand-in's errors looked like a lever arm
+    0.3-0.5 m off."""
     refk, on_ref = m["ref"], np.asarray(m["on_ref"], bool)
-    lever = diagnose.lever_arm_error(refk.rot_be, m["dvel"], refk.gravity_e[:-1], m["dt"],
+    rot = refk.rot_be
+    if est is not None and meta.extra.get("reference_kind") == "gnss":
+        rot = np.array([est.atPose3(fx.X(k)).rotation().matrix() if est.exists(fx.X(k))
+                        else refk.rot_be[k] for k in range(rot.shape[0])])
+    lever = diagnose.lever_arm_error(rot, m["dvel"], refk.gravity_e[:-1], m["dt"],
                                      refk.vel_e, m["rate_b"], on_ref[:-1] & on_ref[1:])
     if lever is not None:
         c_mount = transform.euler_to_dcm(*meta.mounting_rpy_rad)
@@ -303,7 +310,7 @@ def _split_mounting(smoother, c, cov):
 
 
 def _diagnostics(smoother, m: dict, c: np.ndarray, prior_mean: np.ndarray,
-                 prior_sigma: np.ndarray) -> dict:
+                 prior_sigma: np.ndarray, est=None) -> dict:
     """memscal.diagnose on the final solution: the axis map of the MEMS against the
     reference's rotations, the lever-arm pattern in the velocity residuals, coefficients far
     from their prior."""
@@ -321,7 +328,7 @@ def _diagnostics(smoother, m: dict, c: np.ndarray, prior_mean: np.ndarray,
         diagnose.axis_mapping((cs[rel[1:]] - cs[rel[:-1]])[both], theta_ref[both])
     # the lever-arm pattern lives in the reference velocities: none where they are not
     # observations (GNSS fixes without velocities: the stand-in differences positions)
-    lever = lever_arm_fit(smoother.meta, m) if smoother.cfg.use_velocity else None
+    lever = lever_arm_fit(smoother.meta, m, est) if smoother.cfg.use_velocity else None
     xc = None
     rimu = smoother._rimu.get()
     if not smoother.cfg.estimate_time_offset and rimu is not None:

@@ -690,12 +690,21 @@ class Smoother:
                         gtsam.Pose3(gtsam.Rot3(refk.rot_be[j]), refk.pos_e[j]))
                 self._reference_factor_kf[add(fx.reference_pose_observation(
                     k, xhat, refk.rot_be[j], refk.pos_e[j], white.get("att", eye),
-                    white.get("pos", eye), use_att, cfg.use_position), "reference_pose")] = k
+                    white.get("pos", eye), use_att, cfg.use_position, self._arm_mems()),
+                    "reference_pose")] = k
             if cfg.use_velocity:
                 self._reference_factor_kf[add(fx.reference_velocity_observation(
                     k, refk.vel_e[j], white["vel"]), "reference_velocity")] = k
             prev = {"k": k, "t": t}
         self._prev_ref = prev
+
+    def _arm_mems(self) -> np.ndarray | None:
+        """The MEMS relative to the reference point in MEMS axes, m (the lever arm the
+        reference position factors turn with the smoother's attitude); None without one."""
+        arm = np.asarray(self.meta.lever_arm_m, float)
+        if not np.any(arm != 0.0):
+            return None
+        return transform.euler_to_dcm(*self.meta.mounting_rpy_rad).T @ arm
 
     def _reference_factors(self, lo: int, start: int, n_kf: int, m: dict, first: bool,
                            init: gtsam.Values | None, add) -> None:
@@ -708,6 +717,7 @@ class Smoother:
         use_att = cfg.attitude_used("rimu_w" in m)
         gm_ref = self._gauss_markov_reference()
         kdt = cfg.keyframe_dt_s
+        arm_b = self._arm_mems()
         if first:
             self._prev_ref = None
         prev = self._prev_ref
@@ -742,11 +752,14 @@ class Smoother:
                     self._reference_factor_kf[add(fx.reference_pose_gm_factor(
                         prev["k"], xhat(prev), xhat(here), prev["rot"], prev["pos"],
                         here["rot"], here["pos"], pa[n], pp[n], w_att[n], w_pos[n],
-                        use_att, cfg.use_position, k_next=k), "reference_pose")] = k
+                        use_att, cfg.use_position, k_next=k, arm_b=arm_b),
+                        "reference_pose")] = k
                 if cfg.use_velocity:
+                    arm_v = None if arm_b is None else (
+                        xhat(here), here["rot"], np.cross(m["rate_b"][j], arm_b))
                     self._reference_factor_kf[add(fx.reference_velocity_gm_factor(
-                        prev["k"], prev["vel"], here["vel"], pv[n], w_vel[n], k_next=k),
-                        "reference_velocity")] = k
+                        prev["k"], prev["vel"], here["vel"], pv[n], w_vel[n], k_next=k,
+                        arm_velocity=arm_v), "reference_velocity")] = k
             else:
                 # stationary prior of the first keyframe, or (inflated model) every keyframe
                 f_att, f_pos, f_vel = (_absolute_scale(gm_ref, cfg.reference.family(f),
@@ -1109,7 +1122,7 @@ class Smoother:
         rounds, cov = [], None
         for i in range(LEVER_ARM_ROUNDS + 1):
             # the fit is to the reference velocities: none without them
-            fit = lever_arm_fit(self.meta, m) if self.cfg.use_velocity else None
+            fit = lever_arm_fit(self.meta, m, solved[0]) if self.cfg.use_velocity else None
             if fit is None:
                 break
             dl = np.asarray(fit["error_reference_axes_m"])
