@@ -172,6 +172,7 @@ def _flipped_mounting_rpy_deg():
     return tuple(np.degrees(transform.dcm_to_euler(c)))
 
 
+@pytest.mark.slow
 def test_a_car_recovers_a_flipped_mounting_against_gnss_alone():
     """--vehicle car on 10 min of RTK with the unit mounted (180, 0, 180) + (0, -7, 5) deg
     and declared level: the non-holonomic constraints tie pitch and yaw, the 1-m lever arm

@@ -306,6 +306,7 @@ def test_gnss_velocity_errors(gnss_bag):
         _gnss(gnss_bag, "/gnss/odom_noq")
 
 
+@pytest.mark.slow
 def test_gnss_only_round_trip_with_velocity(tmp_path, capsys):
     """A GNSS-only log (no reference INS) -> bag with TwistWithCovarianceStamped velocities
     -> `memscal import ros2 --gnss-velocity-topic`: the NED velocities and sigmas back."""
