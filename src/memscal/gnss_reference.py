@@ -14,7 +14,8 @@ Frames: the GNSS antenna takes the reference INS's place in LogMetadata: ``lever
 the MEMS origin relative to the antenna, in vehicle axes (FRD), ``mounting_rpy_rad`` the
 MEMS axes relative to the vehicle; the stand-in attitude is the vehicle's, body-to-NED.
 
-Public names: GNSS_ERROR_MODEL, reference_kind, with_gnss_reference, gnss_config.
+Public names: GNSS_ERROR_MODEL, GNSS_IMU_SUBSTEPS, reference_kind, with_gnss_reference,
+gnss_config.
 """
 
 from __future__ import annotations
@@ -45,6 +46,9 @@ GNSS_ERROR_MODEL = REF.ReferenceErrorModel(
 #: differenced single-point fixes give ~0.6 s: nothing); its sigma is then the prior of
 #: the estimators' own offset estimate (at least their default).
 COARSE_MAX_SIGMA_S = 0.1
+#: Sub-blocks per interval of the smoother's IMU factors against GNSS alone (memscal.graph.
+#: config.SmootherConfig.imu_substeps: gtsam's bias Jacobians 1.25 % off instead of 5 %).
+GNSS_IMU_SUBSTEPS = 40
 #: Sigma of the stand-in attitude, rad (the alignment's errors: median 0.1-0.4 deg, at most
 #: 1.4 deg seen on simulated drives); never an observation, the filter's initial sigma.
 STAND_IN_ATT_SIGMA_RAD = 0.03
@@ -180,6 +184,7 @@ def gnss_config(cfg, log: CalibrationLog):
               "time_offset_sigma_s": offset_sigma}
     if hasattr(cfg, "use_theta"):
         return replace(cfg, use_theta=False, use_va=False, **common)
+    common["imu_substeps"] = max(cfg.imu_substeps, GNSS_IMU_SUBSTEPS)
     if getattr(cfg, "vehicle", None) is not None:
         common.update(_vehicle_fields(cfg, log))
     return replace(cfg, use_attitude=False, **common)

@@ -99,11 +99,12 @@ class SmootherConfig:
     chunk_keyframes: int = 100
     relinearize_chunks: bool = True     # preintegrate each chunk with the estimate so far
     # sub-blocks per interval fed to gtsam as pseudo-samples (memscal.graph.factors.
-    # pseudo_samples): gtsam's velocity-per-gyro-bias Jacobian is off by 1 / (2 n) of itself,
-    # which (through gravity) makes a rotation of the triads against the body look observed
-    # where nothing observes it (against GNSS alone, 10 sub-blocks put the mounting's roll
-    # 4-6 sigma off; 40 leave it within 1 sigma at the same cost)
-    imu_substeps: int = 40
+    # pseudo_samples): gtsam's velocity-per-gyro-bias Jacobian is off by 1 / (2 n) of itself.
+    # A reference attitude (or its IMU) pins the rotation that this error mimics; against
+    # GNSS alone nothing does, and memscal.gnss_reference.gnss_config raises it to
+    # GNSS_IMU_SUBSTEPS (10 put the mounting 4-6 sigma off there; each sub-block costs
+    # 15 us per interval in gtsam's integration)
+    imu_substeps: int = 10
     outer_iterations: int = 3
     convergence_sigma: float = 0.3
     final_solver: str = "isam2"         # "isam2" (batch, QR) or "lm" (Levenberg-Marquardt)

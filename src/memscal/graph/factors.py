@@ -158,8 +158,9 @@ def coriolis_precompensated(theta, vel, pos, dts, rot_be, pos_e, vel_e, gravity_
 
     gtsam's prediction depends on the preintegrated deltas alone, so the adjustment is
     found on a two-sample stand-in of each interval: first as NavState.coriolis writes it
-    (second order), then by two Newton steps against gtsam's own prediction, so that the
-    wheel's exact formula does not matter (< 1e-9 rad and m/s left). It is spread over the
+    (second order), then by a Newton step against gtsam's own prediction, so that the
+    wheel's exact formula does not matter (1e-10 rad and 2e-8 m/s left per interval: the
+    formula is 1e-4 m/s off). It is spread over the
     sub-blocks in proportion to time (position: its square). theta, vel, pos (K, n, 3) at
     sub-block ends in the interval's first frame, dts (K, n)."""
     t = np.cumsum(dts, axis=1)[..., None]
@@ -184,7 +185,7 @@ def coriolis_precompensated(theta, vel, pos, dts, rot_be, pos_e, vel_e, gravity_
         pk = gtsam.PreintegrationParams(np.asarray(gravity_e[k], float))
         pk.setOmegaCoriolis(OMEGA_IE_E)
         params.append(pk)
-    for _ in range(2):
+    for _ in range(1):
         om, acc, dt = pseudo_samples(th_end[:, None], v_end[:, None], p_end[:, None], tt)
         for k in range(theta.shape[0]):
             pim = gtsam.PreintegratedImuMeasurements(params[k], _ZERO_BIAS)
