@@ -37,3 +37,19 @@ def with_truth_reference(result):
 @pytest.fixture(scope="session")
 def ideal_drive():
     return cached_simulation("ideal", 1)
+
+
+def ideal_keyframe_measurements(driving_s: float, stationary_s: float, seed: int = 3):
+    """An ideal IMU's drive with the true reference, prepared by the smoother as its
+    first pass would: the measurements ``m`` of every keyframe interval
+    (memscal.graph.Smoother._measurements) and the number of intervals."""
+    from memscal.graph import Smoother, SmootherConfig
+
+    sim = cached_simulation("ideal", seed, driving_s, (0.0, 0.0, 0.0), stationary_s)
+    log = with_truth_reference(sim)
+    cal = Smoother(log.metadata, SmootherConfig())
+    cal.add(log.mems, log.reference, log.reference_imu)
+    cal._flush_clocks()
+    kf = cal._keyframes(final=True)
+    n = kf.size - 1
+    return cal._measurements(kf, 0, n, cal.lin), n

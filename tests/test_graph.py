@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import cached_simulation, with_truth_reference
+from conftest import cached_simulation, ideal_keyframe_measurements
 from memscal.graph import Smoother, SmootherConfig, calibrate, solve_batch_lm
 from memscal.graph import factors as fx
 from memscal.graph.result import compare_with_truth
@@ -30,14 +30,7 @@ def short_result(short_drive):
 def test_preintegrated_deltas_match_the_true_trajectory():
     """Earth rate, Coriolis and gravity handling: with an ideal IMU and the true reference,
     gtsam's prediction from our exact deltas reproduces the next keyframe."""
-    sim = cached_simulation("ideal", 3, 600.0, (0.0, 0.0, 0.0), 120.0)
-    log = with_truth_reference(sim)
-    cal = Smoother(log.metadata, SmootherConfig())
-    cal.add(log.mems, log.reference, log.reference_imu)
-    cal._flush_clocks()
-    kf = cal._keyframes(final=True)
-    n = kf.size - 1
-    m = cal._measurements(kf, 0, n, cal.lin)
+    m, n = ideal_keyframe_measurements(600.0, 120.0)
     ref = m["ref"]
     import gtsam
 

@@ -11,8 +11,7 @@ import gtsam
 import numpy as np
 import pytest
 
-from conftest import cached_simulation, with_truth_reference
-from memscal.graph import Smoother, SmootherConfig
+from conftest import ideal_keyframe_measurements
 from memscal.graph import factors as fx
 from memscal.graph._kernels import interval_subdeltas
 from memscal.graph.smoother import _matrix_maps
@@ -138,14 +137,7 @@ def test_the_imu_factor_predicts_the_true_next_keyframe():
     """End to end on an ideal IMU with the true reference: the factors' pseudo-samples
     (Earth terms compensated for gtsam's omegaCoriolis) predict every next keyframe from
     the true one to 1e-7 rad and 1e-5 m/s."""
-    sim = cached_simulation("ideal", 3, 300.0, (0.0, 0.0, 0.0), 60.0)
-    log = with_truth_reference(sim)
-    cal = Smoother(log.metadata, SmootherConfig())
-    cal.add(log.mems, log.reference, log.reference_imu)
-    cal._flush_clocks()
-    kf = cal._keyframes(final=True)
-    n = kf.size - 1
-    m = cal._measurements(kf, 0, n, cal.lin)
+    m, n = ideal_keyframe_measurements(300.0, 60.0)
     ref = m["ref"]
     rot, vel = [], []
     for k in range(n):

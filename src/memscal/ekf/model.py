@@ -81,6 +81,7 @@ from numba import njit
 
 from memscal.coefficients import COEFFICIENT_NAMES
 from memscal.nav import earth
+from memscal.nav._kernels import quat_dcm_into
 
 PSI = slice(0, 3)
 BG_GM = slice(3, 6)
@@ -297,16 +298,7 @@ class IntervalKinematics:
 
 @njit(cache=True)
 def _dcm(q, out):  # pragma: no cover - compiled
-    w, x, y, z = q[0], q[1], q[2], q[3]
-    out[0, 0] = w * w + x * x - y * y - z * z
-    out[0, 1] = 2.0 * (x * y - w * z)
-    out[0, 2] = 2.0 * (x * z + w * y)
-    out[1, 0] = 2.0 * (x * y + w * z)
-    out[1, 1] = w * w - x * x + y * y - z * z
-    out[1, 2] = 2.0 * (y * z - w * x)
-    out[2, 0] = 2.0 * (x * z - w * y)
-    out[2, 1] = 2.0 * (y * z + w * x)
-    out[2, 2] = w * w - x * x - y * y + z * z
+    quat_dcm_into(q[0], q[1], q[2], q[3], out)
 
 
 @njit(cache=True)

@@ -15,6 +15,8 @@ import math
 import numpy as np
 from numba import njit
 
+from memscal.nav._kernels import quat_dcm_into
+
 
 @njit(cache=True)
 def _qmul(p0, p1, p2, p3, q0, q1, q2, q3):
@@ -137,7 +139,7 @@ def matrix_error_sensitivities(dth, dv, dt, idx, t_a, t_g):  # pragma: no cover 
             a0, a1, a2 = dth[k, 0], dth[k, 1], dth[k, 2]
             m0, m1, m2, m3 = _qmul(q0, q1, q2, q3, 1.0, 0.25 * a0, 0.25 * a1, 0.25 * a2)
             nm = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2 + m3 * m3)
-            _dcm(m0 / nm, m1 / nm, m2 / nm, m3 / nm, r)
+            quat_dcm_into(m0 / nm, m1 / nm, m2 / nm, m3 / nm, r)
             h = dt[k]
             x0, x1, x2 = dv[k, 0], dv[k, 1], dv[k, 2]
             for a in range(3):
@@ -175,7 +177,7 @@ def matrix_error_sensitivities(dth, dv, dt, idx, t_a, t_g):  # pragma: no cover 
             nq = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
             q0, q1, q2, q3 = q0 / nq, q1 / nq, q2 / nq, q3 / nq
             ns = math.sqrt(1.0 + 0.25 * (a0 * a0 + a1 * a1 + a2 * a2))
-            _dcm(1.0 / ns, 0.5 * a0 / ns, 0.5 * a1 / ns, 0.5 * a2 / ns, step)
+            quat_dcm_into(1.0 / ns, 0.5 * a0 / ns, 0.5 * a1 / ns, 0.5 * a2 / ns, step)
             for a in range(3):
                 for col in range(3):
                     acc = 0.0
@@ -192,16 +194,3 @@ def matrix_error_sensitivities(dth, dv, dt, idx, t_a, t_g):  # pragma: no cover 
         tb[i] = pb
         tk[i] = pk
     return g, w, vb, vk, tb, tk
-
-
-@njit(cache=True)
-def _dcm(q0, q1, q2, q3, r):
-    r[0, 0] = q0 * q0 + q1 * q1 - q2 * q2 - q3 * q3
-    r[0, 1] = 2 * (q1 * q2 - q0 * q3)
-    r[0, 2] = 2 * (q1 * q3 + q0 * q2)
-    r[1, 0] = 2 * (q1 * q2 + q0 * q3)
-    r[1, 1] = q0 * q0 - q1 * q1 + q2 * q2 - q3 * q3
-    r[1, 2] = 2 * (q2 * q3 - q0 * q1)
-    r[2, 0] = 2 * (q1 * q3 - q0 * q2)
-    r[2, 1] = 2 * (q2 * q3 + q0 * q1)
-    r[2, 2] = q0 * q0 - q1 * q1 - q2 * q2 + q3 * q3

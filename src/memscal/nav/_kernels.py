@@ -49,6 +49,20 @@ def _qmul(p, q, out):
 
 
 @njit(cache=True)
+def quat_dcm_into(w, x, y, z, out):  # pragma: no cover - compiled
+    """The DCM (3, 3) of the unit quaternion (w, x, y, z), written into ``out``."""
+    out[0, 0] = w * w + x * x - y * y - z * z
+    out[0, 1] = 2.0 * (x * y - w * z)
+    out[0, 2] = 2.0 * (x * z + w * y)
+    out[1, 0] = 2.0 * (x * y + w * z)
+    out[1, 1] = w * w - x * x + y * y - z * z
+    out[1, 2] = 2.0 * (y * z - w * x)
+    out[2, 0] = 2.0 * (x * z - w * y)
+    out[2, 1] = 2.0 * (y * z + w * x)
+    out[2, 2] = w * w - x * x - y * y + z * z
+
+
+@njit(cache=True)
 def _qrotvec(phi0, phi1, phi2, out):
     a2 = phi0 * phi0 + phi1 * phi1 + phi2 * phi2
     a = math.sqrt(a2)
