@@ -130,7 +130,7 @@ def test_i2nav_bad_line_names_file_and_line(tmp_path, capsys):
     assert f"{imu}, line 2: 6 columns" in err
     imu.write_text("1.0 0 0 0 0 0 0\n1.005 0 0 nan? 0 0 0\n")
     assert main(["import", "i2nav", str(imu), str(nav), "--out", str(tmp_path / "x.mcap")]) == 2
-    assert "line 2: 'nan?' is not a number" in capsys.readouterr().err
+    assert "line 2, column 4: 'nan?' is not a number" in capsys.readouterr().err
 
 
 def test_csv_round_trip(tmp_path, drive):

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from memscal.errors import MemscalError
-from memscal.importers.text import read_table, write_table
+from memscal.importers.text import column_name, read_table, read_table_rows, write_table
 from memscal.io.records import CalibrationLog, GnssFixes, ImuSamples, ReferenceNav
 from memscal.nav.transform import euler_to_quat, quat_to_euler
 from memscal.protocols.base import parse_axes
@@ -103,73 +103,12 @@ def _columns(path, names: list[str], mapping: dict[str, str], fields, optional=(
 
 
 def _read_csv(path, min_cols: int, what: str) -> tuple[list[str], np.ndarray, np.ndarray]:
-    """(column names, float64 (N, C) with NaN for empty fields, file line of each row), as
-    read_table with a header, but errors on a value name its column."""
-    names: list[str] | None = None
-    blocks: list[tuple[np.ndarray, np.ndarray]] = []   # (values, line numbers)
-    rows: list[list[float]] = []
-    lines: list[int] = []
-    width = sep = None
-    try:
-        f = open(path, encoding="utf-8", errors="replace")
-    except FileNotFoundError:
-        raise MemscalError(f"{path}: {what} file not found") from None
-    except OSError as exc:
-        raise MemscalError(f"{path}: cannot read {what}: {exc.strerror}") from None
-    with f:
-        for lineno, line in enumerate(f, 1):
-            text = line.strip()
-            if not text or text[0] in "#%":
-                continue
-            if sep is None:
-                sep = "," if "," in text else None
-            fields = text.split(sep)
-            if names is None:
-                names = [x.strip() for x in fields]
-                continue
-            try:
-                values = [float(x) for x in fields]
-            except ValueError:                      # empty fields, or not a number
-                values = _parse_fields(path, lineno, fields, names, what)
-            if width is None:
-                if len(values) < min_cols:
-                    raise MemscalError(f"{path}, line {lineno}: {len(values)} columns, a "
-                                       f"{what} line has at least {min_cols}")
-                width = len(values)
-            elif len(values) != width:
-                raise MemscalError(f"{path}, line {lineno}: {len(values)} columns where the "
-                                   f"lines before have {width}")
-            rows.append(values)
-            lines.append(lineno)
-            if len(rows) == 65536:
-                blocks.append((np.array(rows, dtype=np.float64), np.array(lines)))
-                rows, lines = [], []
-    if rows:
-        blocks.append((np.array(rows, dtype=np.float64), np.array(lines)))
-    if not blocks:
-        raise MemscalError(f"{path}: no data lines ({what})")
-    return (names, np.concatenate([b[0] for b in blocks]),
-            np.concatenate([b[1] for b in blocks]))
-
-
-def _name(names: list[str], j: int) -> str:
-    return repr(names[j]) if j < len(names) else str(j + 1)
-
-
-def _parse_fields(path, lineno: int, fields: list[str], names: list[str], what: str):
-    out = []
-    for j, x in enumerate(fields):
-        x = x.strip()
-        try:
-            out.append(float(x) if x else np.nan)
-        except ValueError:
-            raise MemscalError(f"{path}, line {lineno}, column {_name(names, j)}: {x!r} is not "
-                               f"a number ({what})") from None
-    return out
+    """(column names, float64 (N, C) with NaN for empty fields, file line of each row)."""
+    return read_table_rows(path, min_cols, header=True, what=what, empty_as_nan=True)
 
 
 def _cell_error(path, names, lines, k: int, j: int, text: str) -> MemscalError:
-    return MemscalError(f"{path}, line {lines[k]}, column {_name(names, j)}: {text}")
+    return MemscalError(f"{path}, line {lines[k]}, column {column_name(names, j)}: {text}")
 
 
 def _gnss(path, names, a, lines, idx, mapping, t, units: CsvUnits) -> GnssFixes | None:

@@ -1,7 +1,7 @@
 """Reading numeric text tables (whitespace or comma separated) with errors that name the
 file and line. Shared by the i2Nav and CSV importers.
 
-Public names: read_table, write_table, measured_rate_hz
+Public names: read_table, read_table_rows, column_name, write_table, measured_rate_hz
 """
 
 from __future__ import annotations
@@ -17,9 +17,20 @@ def read_table(path: str | os.PathLike, min_cols: int, max_cols: int | None = No
                header: bool = False, what: str = "table") -> tuple[list[str] | None, np.ndarray]:
     """(column names or None, float64 array (N, C)). Comment lines start with '#' or '%';
     with ``header`` the first other line holds the column names."""
+    names, table, _ = read_table_rows(path, min_cols, max_cols, header, what)
+    return names, table
+
+
+def read_table_rows(path: str | os.PathLike, min_cols: int, max_cols: int | None = None,
+                    header: bool = False, what: str = "table", empty_as_nan: bool = False
+                    ) -> tuple[list[str] | None, np.ndarray, np.ndarray]:
+    """read_table, also giving the file line of each row (N,); with ``empty_as_nan`` an
+    empty field is NaN instead of an error. A value that is not a number names its line
+    and column."""
     names = None
-    blocks: list[np.ndarray] = []
+    blocks: list[tuple[np.ndarray, np.ndarray]] = []
     rows: list[list[float]] = []
+    lines: list[int] = []
     width = None
     sep = None
     try:
@@ -41,10 +52,8 @@ def read_table(path: str | os.PathLike, min_cols: int, max_cols: int | None = No
                 continue
             try:
                 values = [float(x) for x in fields]
-            except ValueError:
-                bad = next(x.strip() for x in fields if not _is_float(x))
-                raise MemscalError(f"{path}, line {lineno}: {bad!r} is not a number "
-                                   f"({what})") from None
+            except ValueError:                      # empty fields, or not a number
+                values = _parse_fields(path, lineno, fields, names, what, empty_as_nan)
             if width is None:
                 if len(values) < min_cols or (max_cols is not None and len(values) > max_cols):
                     want = f"{min_cols}" if max_cols == min_cols else \
@@ -56,22 +65,40 @@ def read_table(path: str | os.PathLike, min_cols: int, max_cols: int | None = No
                 raise MemscalError(f"{path}, line {lineno}: {len(values)} columns where the "
                                    f"lines before have {width}")
             rows.append(values)
+            lines.append(lineno)
             if len(rows) == 65536:
-                blocks.append(np.array(rows, dtype=np.float64))
-                rows = []
+                blocks.append((np.array(rows, dtype=np.float64), np.array(lines)))
+                rows, lines = [], []
     if rows:
-        blocks.append(np.array(rows, dtype=np.float64))
+        blocks.append((np.array(rows, dtype=np.float64), np.array(lines)))
     if not blocks:
         raise MemscalError(f"{path}: no data lines ({what})")
-    return names, np.concatenate(blocks) if len(blocks) > 1 else blocks[0]
+    if len(blocks) == 1:
+        return names, blocks[0][0], blocks[0][1]
+    return (names, np.concatenate([b[0] for b in blocks]),
+            np.concatenate([b[1] for b in blocks]))
 
 
-def _is_float(text: str) -> bool:
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
+def column_name(names: list[str] | None, j: int) -> str:
+    """How an error names column j (0-based): its header name, else its number."""
+    return repr(names[j]) if names is not None and j < len(names) else str(j + 1)
+
+
+def _parse_fields(path, lineno: int, fields: list[str], names, what: str,
+                  empty_as_nan: bool) -> list[float]:
+    out = []
+    for j, x in enumerate(fields):
+        x = x.strip()
+        if not x and empty_as_nan:
+            out.append(np.nan)
+            continue
+        try:
+            out.append(float(x))
+        except ValueError:
+            shown = repr(x) if x else "an empty field"
+            raise MemscalError(f"{path}, line {lineno}, column {column_name(names, j)}: "
+                               f"{shown} is not a number ({what})") from None
+    return out
 
 
 def write_table(path: str | os.PathLike, columns: list[np.ndarray], header: str | None = None,
