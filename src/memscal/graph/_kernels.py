@@ -194,3 +194,55 @@ def matrix_error_sensitivities(dth, dv, dt, idx, t_a, t_g):  # pragma: no cover 
         tb[i] = pb
         tk[i] = pk
     return g, w, vb, vk, tb, tk
+
+
+@njit(cache=True)
+def earth_terms_body(t_ref, quat_bn, lat_rad, vel_ned, c_mount, eps_n, rate,
+                     t_out):  # pragma: no cover - compiled
+    """Earth rate w_ie and Coriolis 2 w_ie x v (NED at the reference samples, turned by the
+    attitude error eps_n (N, 3) as v + eps x v) in MEMS body axes C_mount^T C_bn^T, then
+    linearly interpolated to the sorted times t_out (held constant outside t_ref, as
+    np.interp). rate: the Earth's rotation rate, rad/s. Returns we_b, ac_b (M, 3)."""
+    n = t_ref.shape[0]
+    we_ref = np.empty((n, 3))
+    ac_ref = np.empty((n, 3))
+    c = np.empty((3, 3))
+    for i in range(n):
+        w0, w1, w2 = rate * math.cos(lat_rad[i]), 0.0, -rate * math.sin(lat_rad[i])
+        v0, v1, v2 = vel_ned[i, 0], vel_ned[i, 1], vel_ned[i, 2]
+        a0 = 2.0 * (w1 * v2 - w2 * v1)
+        a1 = 2.0 * (w2 * v0 - w0 * v2)
+        a2 = 2.0 * (w0 * v1 - w1 * v0)
+        e0, e1, e2 = eps_n[i, 0], eps_n[i, 1], eps_n[i, 2]
+        w0, w1, w2 = (w0 + e1 * w2 - e2 * w1, w1 + e2 * w0 - e0 * w2,
+                      w2 + e0 * w1 - e1 * w0)
+        a0, a1, a2 = (a0 + e1 * a2 - e2 * a1, a1 + e2 * a0 - e0 * a2,
+                      a2 + e0 * a1 - e1 * a0)
+        quat_dcm_into(quat_bn[i, 0], quat_bn[i, 1], quat_bn[i, 2], quat_bn[i, 3], c)
+        # reference body axes: C_bn^T x
+        bw0 = c[0, 0] * w0 + c[1, 0] * w1 + c[2, 0] * w2
+        bw1 = c[0, 1] * w0 + c[1, 1] * w1 + c[2, 1] * w2
+        bw2 = c[0, 2] * w0 + c[1, 2] * w1 + c[2, 2] * w2
+        ba0 = c[0, 0] * a0 + c[1, 0] * a1 + c[2, 0] * a2
+        ba1 = c[0, 1] * a0 + c[1, 1] * a1 + c[2, 1] * a2
+        ba2 = c[0, 2] * a0 + c[1, 2] * a1 + c[2, 2] * a2
+        for j in range(3):
+            we_ref[i, j] = c_mount[0, j] * bw0 + c_mount[1, j] * bw1 + c_mount[2, j] * bw2
+            ac_ref[i, j] = c_mount[0, j] * ba0 + c_mount[1, j] * ba1 + c_mount[2, j] * ba2
+    m = t_out.shape[0]
+    we_b = np.empty((m, 3))
+    ac_b = np.empty((m, 3))
+    pos = np.searchsorted(t_ref, t_out, side="right")
+    for i in range(m):
+        k = pos[i]
+        if k <= 0 or n == 1:
+            lo, hi, f = 0, 0, 0.0
+        elif k >= n:
+            lo, hi, f = n - 1, n - 1, 0.0
+        else:
+            lo, hi = k - 1, k
+            f = (t_out[i] - t_ref[lo]) / (t_ref[hi] - t_ref[lo])
+        for j in range(3):
+            we_b[i, j] = we_ref[lo, j] + f * (we_ref[hi, j] - we_ref[lo, j])
+            ac_b[i, j] = ac_ref[lo, j] + f * (ac_ref[hi, j] - ac_ref[lo, j])
+    return we_b, ac_b

@@ -24,7 +24,7 @@ JacobianFactor in a LinearContainerFactor. The paper's increment observations
 
 Public names: X, V, B, C_KEY, RB_KEY, M_KEY, CAL_DIM, C_DIM, CAL_NAMES, C_NAMES, SL_TAU,
 pseudo_samples, imu_factor, drift_factors, reference_imu_factor, whitening,
-reference_bias_prior, pose_prior, reference_pose_gm_factor, reference_velocity_gm_factor,
+reference_bias_prior, pose_prior, reference_pose_gm_factors, reference_velocity_gm_factor,
 velocity_prior, relative_pose_factor, lever_arm_position, velocity_change_factor,
 calibration_prior, linear, S, standstill_pose_factor, standstill_velocity_factor,
 nonholonomic_factor.
@@ -32,12 +32,14 @@ nonholonomic_factor.
 
 from __future__ import annotations
 
+import functools
+
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
 from memscal.coefficients import COEFFICIENT_NAMES
-from memscal.nav.transform import skew
+from memscal.nav.transform import dcm_to_rotvec, skew
 
 C_KEY = gtsam.symbol("c", 0)
 RB_KEY = gtsam.symbol("r", 0)
@@ -159,8 +161,12 @@ def coriolis_precompensated(theta, vel, pos, dts, rot_be, pos_e, vel_e, gravity_
     gtsam's prediction depends on the preintegrated deltas alone, so the adjustment is
     found on a two-sample stand-in of each interval: first as NavState.coriolis writes it
     (second order), then by a Newton step against gtsam's own prediction, so that the
-    wheel's exact formula does not matter (1e-10 rad and 2e-8 m/s left per interval: the
-    formula is 1e-4 m/s off). It is spread over the
+    wheel's exact formula does not matter (1e-10 rad and 2e-8 m/s left per interval). The
+    documented formula is 1e-4 m/s off: measured, the 4.3 wheel's prediction also turns the
+    preintegrated deltas with the frame rate (-1.5 (w_b x f) T^2 in velocity and -0.5
+    (w_b x f) T^3 in position for a constant specific force f, as an exact integration in
+    the rotating frame gives). The stand-ins are the one per-interval loop here; the
+    algebra around them is batched. The adjustment is spread over the
     sub-blocks in proportion to time (position: its square). theta, vel, pos (K, n, 3) at
     sub-block ends in the interval's first frame, dts (K, n)."""
     t = np.cumsum(dts, axis=1)[..., None]
@@ -172,31 +178,34 @@ def coriolis_precompensated(theta, vel, pos, dts, rot_be, pos_e, vel_e, gravity_
     th_end = theta[:, -1] + w_b
     v_end = vel[:, -1] + (2.0 * c_b + z_b) * big_t[:, None]
     p_end = pos[:, -1] + (c_b + 0.5 * z_b) * big_t[:, None] ** 2
-    _, jr = _so3_exp_and_jr(theta[:, -1])
-    r_want = np.einsum("kij,kjl->kil", rot_be, _so3_exp_and_jr(theta[:, -1])[0])
+    rot_end, jr = _so3_exp_and_jr(theta[:, -1])
+    jr_inv = np.linalg.inv(jr)
+    r_want = rot_be @ rot_end
     tt = big_t[:, None]
     v_want = vel_e + gravity_e * tt + np.einsum("kij,kj->ki", rot_be, vel[:, -1])
     p_want = (pos_e + vel_e * tt + 0.5 * gravity_e * tt**2
               + np.einsum("kij,kj->ki", rot_be, pos[:, -1]))
-    states = [gtsam.NavState(gtsam.Rot3(rot_be[k]), pos_e[k], vel_e[k])
-              for k in range(theta.shape[0])]
-    params = []
-    for k in range(theta.shape[0]):
-        pk = gtsam.PreintegrationParams(np.asarray(gravity_e[k], float))
+    om, acc, dt = pseudo_samples(th_end[:, None], v_end[:, None], p_end[:, None], tt)
+    got_r = np.empty_like(rot_be)
+    got_v = np.empty_like(v_want)
+    got_p = np.empty_like(p_want)
+    for k, (r_k, p_k, v_k, g_k, a_k, o_k, d_k) in enumerate(zip(
+            rot_be, pos_e, vel_e, gravity_e, acc, om, dt, strict=True)):
+        pk = gtsam.PreintegrationParams(g_k)
         pk.setOmegaCoriolis(OMEGA_IE_E)
-        params.append(pk)
-    for _ in range(1):
-        om, acc, dt = pseudo_samples(th_end[:, None], v_end[:, None], p_end[:, None], tt)
-        for k in range(theta.shape[0]):
-            pim = gtsam.PreintegratedImuMeasurements(params[k], _ZERO_BIAS)
-            pim.integrateMeasurement(acc[k, 0], om[k, 0], dt[k, 0])
-            pim.integrateMeasurement(acc[k, 1], om[k, 1], dt[k, 1])
-            got = pim.predict(states[k], _ZERO_BIAS)
-            e_rot = gtsam.Rot3.Logmap(gtsam.Rot3(got.attitude().matrix().T @ r_want[k]))
-            th_end[k] += np.linalg.solve(jr[k], e_rot)
-            r_i = rot_be[k]
-            v_end[k] += r_i.T @ (v_want[k] - got.velocity())
-            p_end[k] += r_i.T @ (p_want[k] - got.position())
+        pim = gtsam.PreintegratedImuMeasurements(pk, _ZERO_BIAS)
+        pim.integrateMeasurement(a_k[0], o_k[0], d_k[0])
+        pim.integrateMeasurement(a_k[1], o_k[1], d_k[1])
+        got = pim.predict(gtsam.NavState(gtsam.Rot3(r_k), p_k, v_k), _ZERO_BIAS)
+        got_r[k] = got.attitude().matrix()
+        got_v[k] = got.velocity()
+        got_p[k] = got.position()
+    # one Newton step: the rotation error Log(R_got^T R_want) through Jr^-1, the velocity
+    # and position misses in the interval's first frame
+    e_rot = dcm_to_rotvec(np.einsum("kji,kjl->kil", got_r, r_want))
+    th_end += np.einsum("kij,kj->ki", jr_inv, e_rot)
+    v_end += np.einsum("kji,kj->ki", rot_be, v_want - got_v)
+    p_end += np.einsum("kji,kj->ki", rot_be, p_want - got_p)
     return (theta + (th_end - theta[:, -1])[:, None] * frac,
             vel + (v_end - vel[:, -1])[:, None] * frac,
             pos + (p_end - pos[:, -1])[:, None] * frac**2)
@@ -211,16 +220,24 @@ def imu_factor(k: int, omegas, accs, dts, gravity_e, gyro_noise: float, accel_no
     deltas (coning and sculling as in the mechanization) at every sub-block end, so that
     the deltas are exact and gtsam's covariance and bias Jacobians follow the actual motion
     within the interval."""
-    params = gtsam.PreintegrationParams(np.asarray(gravity_e, float))
-    params.setGyroscopeCovariance(np.eye(3) * gyro_noise**2)
-    params.setAccelerometerCovariance(np.eye(3) * accel_noise**2)
-    params.setIntegrationCovariance(np.eye(3) * integration_sigma**2)
+    gyro_cov, accel_cov, int_cov = _noise_covariances(gyro_noise, accel_noise,
+                                                      integration_sigma)
+    params = gtsam.PreintegrationParams(gravity_e)
+    params.setGyroscopeCovariance(gyro_cov)
+    params.setAccelerometerCovariance(accel_cov)
+    params.setIntegrationCovariance(int_cov)
     # the data are prepared for it (coriolis_precompensated)
     params.setOmegaCoriolis(OMEGA_IE_E)
     pim = gtsam.PreintegratedImuMeasurements(params, _ZERO_BIAS)
-    for i in range(dts.shape[0]):
-        pim.integrateMeasurement(accs[i], omegas[i], dts[i])
+    for acc, omega, dt in zip(accs, omegas, dts.tolist(), strict=True):
+        pim.integrateMeasurement(acc, omega, dt)
     return gtsam.ImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k), pim)
+
+
+@functools.lru_cache(maxsize=8)
+def _noise_covariances(gyro_noise: float, accel_noise: float, integration_sigma: float):
+    """The isotropic (3, 3) covariances of gtsam's PreintegrationParams, made once."""
+    return tuple(np.eye(3) * s**2 for s in (gyro_noise, accel_noise, integration_sigma))
 
 
 def drift_factors(k0: int, lin: dict, lin_prev: dict, phi_a, phi_g, q_sigma, iv: dict,
@@ -363,49 +380,56 @@ def lever_arm_position(xhat: gtsam.Pose3, rot, pos, arm_b):
     return np.asarray(pos, float) + (r - rot) @ arm_b, -r @ skew(arm_b)
 
 
-def reference_pose_gm_factor(k: int, xhat_i: gtsam.Pose3, xhat_j: gtsam.Pose3, rot_i, pos_i,
-                             rot_j, pos_j, phi_att: float, phi_pos: float, w_att_e, w_pos_e,
-                             use_attitude: bool = True, use_position: bool = True,
-                             k_next: int | None = None, arm_b=None):
-    """Reference attitude and position from keyframe k to k_next (default k+1; later across
-    a reference outage) with first-order Gauss-Markov reference errors, decorrelated by
-    differencing (Bryson and Henrikson 1968): with
-    eps = Log(R_ref R^T) (ECEF rotation error) and rho = p_ref - p, the step
+def reference_pose_gm_factors(keys_i, keys_j, r_hat_i, p_hat_i, r_hat_j, p_hat_j, rot_i,
+                              pos_i, rot_j, pos_j, phi_att, phi_pos, w_att_e, w_pos_e,
+                              lin_point: gtsam.Values, use_attitude: bool = True,
+                              use_position: bool = True, arm_b=None) -> list:
+    """Reference attitude and position from keyframe keys_i[n] to keys_j[n] (the next one
+    with a reference sample, across an outage too) with first-order Gauss-Markov reference
+    errors, decorrelated by differencing (Bryson and Henrikson 1968): with eps =
+    Log(R_ref R^T) (ECEF rotation error) and rho = p_ref - p, the step
     ``[eps_j - phi_att eps_i, rho_j - phi_pos rho_i]`` is white with covariance q (ECEF),
-    given by its whitening ``w_att_e``, ``w_pos_e`` (``whitening(q)``).
-    Linearized at the current poses xhat (R = Rhat Exp(d_rot), p = that + Rhat d_t): exact
-    to first order in the small reference error and rebuilt at every relinearization."""
+    given by its whitening ``w_att_e``, ``w_pos_e`` (``whitening(q)``, (N, 3, 3)).
+    Linearized at the current poses (r_hat, p_hat: (N, 3, 3), (N, 3), held as X(k) in
+    ``lin_point``; R = Rhat Exp(d_rot), p = that + Rhat d_t): exact to first order in the
+    small reference error and rebuilt at every relinearization. rot/pos: the reference's
+    MEMS pose (ECEF); phi_att, phi_pos (N,). Blocks are computed for all steps at once."""
+    n = len(keys_i)
     a_i, a_j, b = [], [], []
-    r_i, r_j = xhat_i.rotation().matrix(), xhat_j.rotation().matrix()
     if use_attitude:
-        e_i = gtsam.Rot3.Logmap(gtsam.Rot3(rot_i @ r_i.T))
-        e_j = gtsam.Rot3.Logmap(gtsam.Rot3(rot_j @ r_j.T))
-        blk_i, blk_j = np.zeros((3, 6)), np.zeros((3, 6))
-        blk_i[:, :3] = phi_att * w_att_e @ r_i
-        blk_j[:, :3] = -w_att_e @ r_j
+        e_i = dcm_to_rotvec(rot_i @ np.swapaxes(r_hat_i, 1, 2))
+        e_j = dcm_to_rotvec(rot_j @ np.swapaxes(r_hat_j, 1, 2))
+        blk_i, blk_j = np.zeros((n, 3, 6)), np.zeros((n, 3, 6))
+        blk_i[:, :, :3] = phi_att[:, None, None] * (w_att_e @ r_hat_i)
+        blk_j[:, :, :3] = -(w_att_e @ r_hat_j)
         a_i.append(blk_i)
         a_j.append(blk_j)
-        b.append(-w_att_e @ (e_j - phi_att * e_i))
+        b.append(-np.einsum("nij,nj->ni", w_att_e, e_j - phi_att[:, None] * e_i))
     if use_position:
-        p_i, p_j = xhat_i.translation(), xhat_j.translation()
-        data_i, d_i = lever_arm_position(xhat_i, rot_i, pos_i, arm_b)
-        data_j, d_j = lever_arm_position(xhat_j, rot_j, pos_j, arm_b)
-        blk_i, blk_j = np.zeros((3, 6)), np.zeros((3, 6))
-        blk_i[:, :3] = -phi_pos * w_pos_e @ d_i
-        blk_i[:, 3:] = phi_pos * w_pos_e @ r_i
-        blk_j[:, :3] = w_pos_e @ d_j
-        blk_j[:, 3:] = -w_pos_e @ r_j
+        data_i, d_i = _lever_arm_positions(r_hat_i, rot_i, pos_i, arm_b)
+        data_j, d_j = _lever_arm_positions(r_hat_j, rot_j, pos_j, arm_b)
+        blk_i, blk_j = np.zeros((n, 3, 6)), np.zeros((n, 3, 6))
+        blk_i[:, :, :3] = -phi_pos[:, None, None] * (w_pos_e @ d_i)
+        blk_i[:, :, 3:] = phi_pos[:, None, None] * (w_pos_e @ r_hat_i)
+        blk_j[:, :, :3] = w_pos_e @ d_j
+        blk_j[:, :, 3:] = -(w_pos_e @ r_hat_j)
         a_i.append(blk_i)
         a_j.append(blk_j)
-        b.append(-w_pos_e @ ((data_j - p_j) - phi_pos * (data_i - p_i)))
-    n = 3 * len(b)
-    kn = k + 1 if k_next is None else k_next
-    jf = gtsam.JacobianFactor(X(k), np.vstack(a_i), X(kn), np.vstack(a_j), np.concatenate(b),
-                              gtsam.noiseModel.Unit.Create(n))
-    lin = gtsam.Values()
-    lin.insert(X(k), xhat_i)
-    lin.insert(X(kn), xhat_j)
-    return gtsam.LinearContainerFactor(jf, lin)
+        b.append(-np.einsum("nij,nj->ni", w_pos_e,
+                            (data_j - p_hat_j) - phi_pos[:, None] * (data_i - p_hat_i)))
+    a_i, a_j, b = np.concatenate(a_i, axis=1), np.concatenate(a_j, axis=1), np.hstack(b)
+    unit = gtsam.noiseModel.Unit.Create(b.shape[1])
+    return [gtsam.LinearContainerFactor(
+        gtsam.JacobianFactor(X(k), a_i[m], X(kn), a_j[m], b[m], unit), lin_point)
+        for m, (k, kn) in enumerate(zip(keys_i, keys_j, strict=True))]
+
+
+def _lever_arm_positions(r_hat, rot, pos, arm_b):
+    """lever_arm_position for N attitudes r_hat (N, 3, 3) at once."""
+    if arm_b is None:
+        return np.asarray(pos, float), np.zeros_like(r_hat)
+    arm_b = np.asarray(arm_b, float)
+    return pos + (r_hat - rot) @ arm_b, -r_hat @ skew(arm_b)
 
 
 def reference_velocity_gm_factor(k: int, vel_i, vel_j, phi_vel: float, w_vel_e,

@@ -10,7 +10,7 @@ acceleration ``2 omega_ie x v`` (``ac_b``, with the reference velocity) are remo
 MEMS increments before preintegration; normal gravity (which contains the centrifugal term)
 at each interval's midpoint is the preintegration's gravity vector.
 
-Public names: ReferenceAtKeyframes, fill_outages, window, reference_at_keyframes,
+Public names: ReferenceAtKeyframes, keyframe_rows, fill_outages, window, reference_at_keyframes,
 earth_terms_in_body, reference_imu_for_mems, mems_pose_in_ecef, AttitudeErrors, at_rest,
 rotation_in_window.
 """
@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from memscal.graph._kernels import earth_terms_body
 from memscal.io.records import ImuSamples, LogMetadata, ReferenceNav
 from memscal.nav import earth, increments, strapdown, transform
 from memscal.nav.epochs import outages
@@ -50,6 +51,11 @@ class ReferenceAtKeyframes:
     att_cov_e: np.ndarray
     pos_cov_e: np.ndarray
     c_ne: np.ndarray
+
+
+def keyframe_rows(refk: ReferenceAtKeyframes, start: int, stop: int) -> ReferenceAtKeyframes:
+    """Keyframes start .. stop-1 of ``refk`` (views)."""
+    return ReferenceAtKeyframes(**{k: v[start:stop] for k, v in refk.__dict__.items()})
 
 
 def fill_outages(ref: ReferenceNav, spacing_s: float, imus: list[tuple[ImuSamples, bool]],
@@ -240,13 +246,6 @@ class AttitudeErrors:
     time_s: np.ndarray
     eps_n: np.ndarray
 
-    def rotate(self, time_s: np.ndarray, v_n: np.ndarray) -> np.ndarray:
-        """NED vectors v_n (M, 3) at ``time_s`` such that C_bn_ref^T of them is C_bn^T v_n:
-        Exp(eps) v ~ v + eps x v (eps interpolated linearly; eps^2 ~ 4e-8 neglected)."""
-        eps = np.stack([np.interp(time_s, self.time_s, self.eps_n[:, j]) for j in range(3)],
-                       axis=-1)
-        return v_n + np.cross(eps, v_n)
-
 
 def earth_terms_in_body(ref: ReferenceNav, meta: LogMetadata, mems_time_s: np.ndarray,
                         att_err: AttitudeErrors | None = None):
@@ -258,17 +257,14 @@ def earth_terms_in_body(ref: ReferenceNav, meta: LogMetadata, mems_time_s: np.nd
     of 2e-4 rad turns 1.5e-8 rad/s (0.003 deg/h) of Earth rate into the wrong axis."""
     ref = window(ref, mems_time_s[0], mems_time_s[-1])
     c_mount = transform.euler_to_dcm(*meta.mounting_rpy_rad)
-    c_bn = transform.quat_to_dcm(ref.quat_bn) @ c_mount              # MEMS body -> NED
-    w_ie = earth.earth_rate_ned(ref.lat_rad)
-    cor = 2.0 * np.cross(w_ie, ref.vel_ned_m_s)
-    if att_err is not None:
-        w_ie, cor = att_err.rotate(ref.time_s, w_ie), att_err.rotate(ref.time_s, cor)
-    we_ref = np.einsum("kji,kj->ki", c_bn, w_ie)
-    ac_ref = np.einsum("kji,kj->ki", c_bn, cor)
-    t_ref = ref.time_s
-    we_b = np.stack([np.interp(mems_time_s, t_ref, we_ref[:, j]) for j in range(3)], -1)
-    ac_b = np.stack([np.interp(mems_time_s, t_ref, ac_ref[:, j]) for j in range(3)], -1)
-    return we_b, ac_b
+    if att_err is None:
+        eps = np.zeros((ref.time_s.size, 3))
+    else:
+        eps = np.stack([np.interp(ref.time_s, att_err.time_s, att_err.eps_n[:, j])
+                        for j in range(3)], axis=-1)
+    return earth_terms_body(ref.time_s, np.ascontiguousarray(ref.quat_bn), ref.lat_rad,
+                            np.ascontiguousarray(ref.vel_ned_m_s), c_mount, eps, earth.RATE,
+                            np.ascontiguousarray(mems_time_s, dtype=float))
 
 
 def reference_imu_for_mems(ref_imu: ImuSamples, ref: ReferenceNav, meta: LogMetadata,

@@ -320,12 +320,10 @@ def _diagnostics(smoother, m: dict, c: np.ndarray, prior_mean: np.ndarray,
     theta_ref = np.array([gtsam.Rot3.Logmap(gtsam.Rot3(refk.rot_be[k].T @ refk.rot_be[k + 1]))
                           for k in range(n - 1)])
     # the raw MEMS rotations (the estimate may have absorbed part of a wrong mapping)
-    cs = np.cumsum(m["split"].dtheta_rad, axis=0)
-    rel = m["split"].index
     # against GNSS alone the reference attitude is a stand-in made from the MEMS's own
     # rotations (memscal.gnss_reference): no independent axis map to compare with
     axes = None if smoother.meta.extra.get("reference_kind") == "gnss" else \
-        diagnose.axis_mapping((cs[rel[1:]] - cs[rel[:-1]])[both], theta_ref[both])
+        diagnose.axis_mapping(np.asarray(m["theta_raw"])[both], theta_ref[both])
     # the lever-arm pattern lives in the reference velocities: none where they are not
     # observations (GNSS fixes without velocities: the stand-in differences positions)
     lever = lever_arm_fit(smoother.meta, m, est) if smoother.cfg.use_velocity else None

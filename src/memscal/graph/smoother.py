@@ -160,6 +160,26 @@ def _interval_rows(m: dict) -> np.ndarray:
                       *(m[k].reshape(n, 27) for k in _MAPS)])
 
 
+#: Intervals per block of _measurements (~30 MB of per-sample arrays at 100 Hz).
+MEASURE_BLOCK = 500
+
+
+def _joined(parts: list[dict]) -> dict:
+    """Per-interval outputs of consecutive blocks, joined: arrays concatenated, or, where
+    the blocks' sub-sample counts differ (an interval shorter than imu_substeps samples),
+    lists of per-interval arrays (the factors only index them)."""
+    if len(parts) == 1:
+        return parts[0]
+    out = {}
+    for key in parts[0]:
+        arrays = [p[key] for p in parts]
+        if all(np.ndim(x) > 0 and x.shape[1:] == arrays[0].shape[1:] for x in arrays):
+            out[key] = np.concatenate(arrays)
+        else:
+            out[key] = [row for x in arrays for row in x]
+    return out
+
+
 def _interval_of_row(row: np.ndarray) -> dict:
     out = {"u_a": row[0:3], "u_g": row[3:6], "du_a": row[6:9], "du_g": row[9:12]}
     for i, k in enumerate(_MAPS):
@@ -254,6 +274,8 @@ class Smoother:
         # per interval: mean corrected [specific force, rate] and their rates of change
         self._u = np.zeros((0, 93))
         self._split_cache: dict = {}
+        self._zero_bias_values = gtsam.Values()   # B(0 .. count-1) at zero (_zero_biases)
+        self._zero_bias_count = 0
         self._static_cache: dict = {}
         self._chunk_lins: list[tuple[int, int, _Lin]] = []
         self._kf_all: Epochs | None = None
@@ -464,9 +486,28 @@ class Smoother:
 
     def _measurements(self, kf: Epochs, lo: int, hi: int, lin: _Lin) -> dict:
         """Everything the factors of intervals lo..hi-1 need, under corrections lin: the
-        corrected MEMS data preintegrated exactly per interval."""
+        corrected MEMS data preintegrated exactly per interval, block by block
+        (MEASURE_BLOCK intervals: a pass over the whole log holds one block's per-sample
+        arrays at a time, not the drive's)."""
         t_start = time.perf_counter()
         st = self._static(kf, lo, hi)
+        blocks = st.setdefault("blocks", {})
+        parts = []
+        for a in range(lo, hi, MEASURE_BLOCK):
+            b = min(a + MEASURE_BLOCK, hi)
+            if (a, b) not in blocks:
+                blocks[(a, b)] = {"times": st["times"][a - lo:b - lo + 1],
+                                  "ref_w": st["ref_w"],
+                                  "ref": problem.keyframe_rows(st["ref"], a - lo, b - lo + 1)}
+            parts.append(self._block_measurements(blocks[(a, b)], a, b, lin))
+        out = {k: v for k, v in st.items() if k not in ("rimu", "blocks")}
+        out.update(_joined(parts))
+        self.timings["preintegration"] += time.perf_counter() - t_start
+        return out
+
+    def _block_measurements(self, st: dict, lo: int, hi: int, lin: _Lin) -> dict:
+        """_measurements' per-interval outputs for one block lo..hi-1 (``st``: its keyframe
+        times, the reference window and the reference at its keyframes)."""
         entry = self._split(st, (lo, hi), lin.tau)
         sp = entry["split"]
         rel, dt = sp.index, sp.dt_s
@@ -484,11 +525,13 @@ class Smoother:
         cs_dv = np.cumsum(dv, axis=0)
         theta_c = cs_th[rel[1:]] - cs_th[rel[:-1]]
         vel_c = cs_dv[rel[1:]] - cs_dv[rel[:-1]]
+        cs_raw = np.cumsum(sp.dtheta_rad, axis=0)
         n_sub = max(1, min(self.cfg.imu_substeps, int(np.min(np.diff(rel)))))
         earth = self._earth_inputs(st, entry, lin.att_err)
         we_b, ac_b = earth["we_b"], earth["ac_b"]
-        out = {k: v for k, v in st.items() if k != "rimu"}
-        out.update({"split": sp, "rel": rel, "mems_ok": entry["mems_ok"]})
+        out = {"mems_ok": entry["mems_ok"],
+               # the raw MEMS rotation of each interval (memscal.diagnose's axis map)
+               "theta_raw": cs_raw[rel[1:]] - cs_raw[rel[:-1]]}
         out.update({k: v for k, v in earth.items() if k.startswith("rimu_")})
         # rates of change across each interval (corrected data, +-10 ms at its ends): what
         # a time offset of the stamps turns into an apparent bias
@@ -511,7 +554,6 @@ class Smoother:
                     "du_g": np.diff(w_ends, axis=0) / dtime[:, None],
                     "du_a": np.diff(f_ends, axis=0) / dtime[:, None],
                     "theta_c": theta_c, "vel_c": vel_c})
-        self.timings["preintegration"] += time.perf_counter() - t_start
         return out
 
     def _earth_attitude(self, st: dict, att_err: problem.AttitudeErrors | None):
@@ -525,7 +567,7 @@ class Smoother:
             eps_n = np.stack([np.interp(st["times"][:-1], att_err.time_s, att_err.eps_n[:, j])
                               for j in range(3)], axis=-1)
             eps_e = np.einsum("kij,kj->ki", refk.c_ne[:-1], eps_n)
-            rot = np.array([gtsam.Rot3.Expmap(-e).matrix() for e in eps_e]) @ rot
+            rot = transform.dcm_from_rotvec(-eps_e) @ rot
         return rot, refk.pos_e[:-1], refk.vel_e[:-1], refk.gravity_e[:-1]
 
     # --------------------------------------------------------------------------- factors
@@ -561,7 +603,7 @@ class Smoother:
         if cfg.reference_error_model == "augmented":
             self._augmented_reference_factors(lo, start, n_kf, m, first, values, add)
         else:
-            self._reference_factors(lo, start, n_kf, m, first, init, add)
+            self._reference_factors(lo, start, n_kf, m, first, init, values, add)
         self._standstill(lo, start, n_kf, m, values, first, init is not None, add)
         if cfg.vehicle is not None:
             self._vehicle_factors(lo, start, n_kf, m, lin, values, add)
@@ -599,12 +641,15 @@ class Smoother:
         for f in fx.drift_factors(lo, ld, ld_prev, phi_a, phi_g, np.maximum(q, 1e-15), ivs,
                                   u_prev, d_all[lo:lo + n_int], d_prev):
             add(f, "drift")
+        # one call for all B(k) (a per-key insert or update of a bias costs ~100 us in the
+        # bindings' overload resolution)
+        zero_b = self._zero_biases(lo, lo + n_int)
+        if init is None:
+            values.insert(zero_b)
+        else:
+            values.update(zero_b)
         for j in range(n_int):
             k = lo + j
-            if init is None:
-                values.insert(fx.B(k), gtsam.imuBias.ConstantBias())
-            else:
-                values.update(fx.B(k), gtsam.imuBias.ConstantBias())
             dt = m["dt"][j]
             if m["mems_ok"][j]:
                 add(fx.imu_factor(k, m["w_sub"][j], m["a_sub"][j], m["dt_sub"][j],
@@ -639,6 +684,26 @@ class Smoother:
                                               + np.eye(3) * 1e-10),
                     "increments")
         return graph, values, kinds, _interval(m, n_int - 1)
+
+    def _zero_biases(self, lo: int, hi: int) -> gtsam.Values:
+        """Values holding B(lo) .. B(hi-1) at zero. Each bias is made once, as the chunks
+        come (inserting one costs ~90 us in the bindings' overload resolution), and all of
+        them are kept for the passes over the whole log."""
+        zero = gtsam.imuBias.ConstantBias()
+        made = self._zero_bias_count
+        if lo == made:
+            new = gtsam.Values()
+            for k in range(lo, hi):
+                new.insert(fx.B(k), zero)
+            self._zero_bias_values.insert(new)
+            self._zero_bias_count = hi
+            return new
+        if lo == 0 and hi == made:
+            return self._zero_bias_values
+        out = gtsam.Values()
+        for k in range(lo, hi):
+            out.insert(fx.B(k), zero)
+        return out
 
     def _gauss_markov_reference(self) -> bool:
         """Gauss-Markov reference factors (differenced, or with the error as a variable:
@@ -707,7 +772,7 @@ class Smoother:
         return transform.euler_to_dcm(*self.meta.mounting_rpy_rad).T @ arm
 
     def _reference_factors(self, lo: int, start: int, n_kf: int, m: dict, first: bool,
-                           init: gtsam.Values | None, add) -> None:
+                           init: gtsam.Values | None, values: gtsam.Values, add) -> None:
         """The reference's attitude, position and velocity at the keyframes of this chunk
         that sit on reference samples. Gauss-Markov model: the first such keyframe of the
         log gets the stationary prior, every later one the differenced factor from the
@@ -738,22 +803,40 @@ class Smoother:
             w_pos = fx.whitening(_differenced_cov(pp, refk.pos_cov_e[jj], mp))
             w_vel = fx.whitening(_differenced_cov(pv, refk.vel_cov_e[jj], mv))
 
+        # the linearization point: the poses of the last solution, else the reference's
+        base = init if init is not None else values
+        lin_point = base
+
         def xhat(d):
+            nonlocal lin_point
             key = fx.X(d["k"])
-            if init is not None and init.exists(key):
-                return init.atPose3(key)
-            return gtsam.Pose3(gtsam.Rot3(d["rot"]), d["pos"])
+            if lin_point.exists(key):
+                return lin_point.atPose3(key)
+            pose = gtsam.Pose3(gtsam.Rot3(d["rot"]), d["pos"])
+            if lin_point is base:
+                lin_point = gtsam.Values(base)
+            lin_point.insert(key, pose)
+            return pose
+
+        pose_gm = {}
+        if steps and (use_att or cfg.use_position):
+            pair = [(prevs[i], heres[i]) for i in steps]
+            mat_i = np.array([xhat(p).matrix() for p, _ in pair])
+            mat_j = np.array([xhat(h).matrix() for _, h in pair])
+            pose_gm = dict(zip(steps, fx.reference_pose_gm_factors(
+                [p["k"] for p, _ in pair], [h["k"] for _, h in pair],
+                mat_i[:, :3, :3], mat_i[:, :3, 3], mat_j[:, :3, :3], mat_j[:, :3, 3],
+                np.array([p["rot"] for p, _ in pair]), np.array([p["pos"] for p, _ in pair]),
+                np.array([h["rot"] for _, h in pair]), np.array([h["pos"] for _, h in pair]),
+                pa, pp, w_att, w_pos, lin_point, use_att, cfg.use_position, arm_b),
+                strict=True))
 
         for i, (j, here) in enumerate(zip(js, heres, strict=True)):
             k, prev = here["k"], prevs[i]
             if i in step_of:
                 n = step_of[i]
                 if use_att or cfg.use_position:
-                    self._reference_factor_kf[add(fx.reference_pose_gm_factor(
-                        prev["k"], xhat(prev), xhat(here), prev["rot"], prev["pos"],
-                        here["rot"], here["pos"], pa[n], pp[n], w_att[n], w_pos[n],
-                        use_att, cfg.use_position, k_next=k, arm_b=arm_b),
-                        "reference_pose")] = k
+                    self._reference_factor_kf[add(pose_gm[i], "reference_pose")] = k
                 if cfg.use_velocity:
                     arm_v = None if arm_b is None else (
                         xhat(here), here["rot"], np.cross(m["rate_b"][j], arm_b))

@@ -17,9 +17,9 @@ Conventions:
 Reference: Groves (2013) sections 2.2-2.4; Savage (2000) ch. 3 and 7.
 
 Public names: skew, quat_mult, quat_conj, quat_normalize, quat_to_dcm, dcm_to_quat,
-quat_from_rotvec, quat_to_rotvec, dcm_from_rotvec, euler_to_dcm, dcm_to_euler, euler_to_quat,
-quat_to_euler, quat_rotate, geodetic_to_ecef, ecef_to_geodetic, dcm_ecef_to_ned,
-ned_offset_to_geodetic.
+quat_from_rotvec, quat_to_rotvec, dcm_to_rotvec, dcm_from_rotvec, euler_to_dcm, dcm_to_euler,
+euler_to_quat, quat_to_euler, quat_rotate, geodetic_to_ecef, ecef_to_geodetic,
+dcm_ecef_to_ned, ned_offset_to_geodetic.
 """
 
 from __future__ import annotations
@@ -128,6 +128,11 @@ def quat_to_rotvec(q):
     small = s < 1e-9
     k = np.where(small, 2.0 / np.maximum(q[..., :1], 1e-300), angle / np.where(small, 1.0, s))
     return k * q[..., 1:]
+
+
+def dcm_to_rotvec(c):
+    """Rotation vector (rad) of DCMs (..., 3, 3), batched SO(3) logarithm."""
+    return quat_to_rotvec(dcm_to_quat(c))
 
 
 def dcm_from_rotvec(phi):
