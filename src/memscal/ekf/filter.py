@@ -587,68 +587,106 @@ def _initial_covariance(prep: _Prepared, noise: M.SensorNoise, prior: Prior, cfg
     return p0
 
 
-def _filter_pass(log: CalibrationLog, cfg: EkfConfig, factory: CoefficientSet | None,
-                 report_progress, applied_offset_s: float) -> EkfResult:
-    """One pass of the filter over a log on the reference clock, whose MEMS stamps carry
-    ``applied_offset_s`` of time offset already estimated."""
-    t_wall = _time.perf_counter()
-    prior = resolve_prior(log, factory, cfg)
-    prep = _prepare(log, cfg)
-    meta = log.metadata
-    noise = prior.noise
-    q_mount = transform.euler_to_quat(*meta.mounting_rpy_rad)
-    c_mount = transform.quat_to_dcm(q_mount)
-    n_s, n_a = M.N_STATE, M.N_AUG
+_I3 = np.eye(3)
 
-    tau_sigma = cfg.time_offset_sigma_s if cfg.estimate_time_offset else 1e-9
-    scale = _state_scale(noise, prior, cfg, tau_sigma)
-    inv_scale = 1.0 / scale
-    p0 = _initial_covariance(prep, noise, prior, cfg, tau_sigma)
-    s_perm = scale[:n_s]
-    P = p0 * np.outer(inv_scale[:n_s], inv_scale[:n_s])
-    x = np.zeros(n_s)            # physical error-state estimate (ref parts persist)
 
-    # ---- nominal state and coefficients
-    bg = prior.mean[0:3].copy()
-    kg = prior.mean[3:12].reshape(3, 3).copy()
-    ba = prior.mean[12:15].copy()
-    ka = prior.mean[15:24].reshape(3, 3).copy()
-    ggm = np.zeros(3)
-    agm = np.zeros(3)
-    lat, lon, h = float(prep.lat[0]), float(prep.lon[0]), float(prep.h[0])
-    vel = prep.vel[0].copy()
-    quat = prep.quat[0].copy()
+@dataclass
+class _Interval:
+    """One update interval as propagation leaves it, for its observations, updates and
+    feedback."""
 
-    n_ep = prep.bounds.size
-    hist = EkfHistory.allocate(n_ep - 1, n_s, M.STATE_NAMES[:n_s])
-    use = {"position": cfg.use_position, "velocity": cfg.use_velocity,
-           "theta": cfg.use_theta, "va": cfg.use_va}
-    stats = {k: {"accepted": 0, "rejected": 0, "first_rejections_s": [], "nis_sum": 0.0,
-                 "skipped_mems_gap": 0, "skipped_reference_gap": 0} for k in OBS_TYPES}
-    gate2 = cfg.gate_sigma**2
-    eye3 = np.eye(3)
-    mt, mth, mdv = prep.mems.time_s, prep.mems.dtheta_rad, prep.mems.dvel_m_s
-    mdt, mgap = prep.mems.dt_s, prep.mems.gap
-    phi_p = phi_v = phi_att = 1.0
-    n_updates = 0
-    restart, restarts = False, 0
-    t_prop = t_upd = 0.0
-    last_prog = -1.0
-    report_progress("ekf", 0.0)
+    i: int                      # index of the epoch ending the interval
+    t_e: float                  # its time, s
+    dt_i: float                 # interval length, s
+    gap: bool                   # MEMS samples lost inside the interval
+    # (m + 1, 3) corrected increments of samples ka_ .. kb_ (rad, m/s); row 0 ends at the
+    # interval start (the mechanization's previous sample only)
+    cth: np.ndarray
+    cdv: np.ndarray
+    sums: dict                  # the interval integrals of model.interval_transition
+    phi_v: float                # reference velocity-error Gauss-Markov transition
+    phi_att: float              # reference attitude-error Gauss-Markov transition
+    lat_e: float                # MEMS solution at the end: rad, rad, m, NED m/s, body-to-NED
+    lon_e: float
+    h_e: float
+    v_e: np.ndarray
+    q_e: np.ndarray
+    pa: np.ndarray              # (N_AUG, N_AUG) scaled augmented covariance, updated in place
+    xs: np.ndarray              # (N_AUG,) scaled augmented state, updated in place
 
-    for i in range(1, n_ep):
+
+class _Pass:
+    """One pass of the filter over a log: its fixed inputs, the filter's state between update
+    epochs, and one method per step of an update interval (``propagate``, ``observe``,
+    ``update``, ``feedback``; see the module docstring) and ``result``.
+
+    ``P`` is the covariance of the permanent states kept scaled, ``P / (S S^T)`` with
+    ``S = s_perm`` (``_state_scale``); ``x`` is the physical error-state estimate (its
+    reference parts persist across feedbacks). Nominal MEMS state: lat, lon (rad), h (m), vel
+    (NED, m/s), quat (body to NED). Coefficients (errors remaining in the logged data): bg
+    (rad/s), kg, ba (m/s^2), ka; ggm, agm the Gauss-Markov drift estimates.
+    """
+
+    def __init__(self, log: CalibrationLog, cfg: EkfConfig, factory: CoefficientSet | None):
+        self.log, self.cfg = log, cfg
+        self.prior = prior = resolve_prior(log, factory, cfg)
+        self.prep = prep = _prepare(log, cfg)
+        self.noise = noise = prior.noise
+        q_mount = transform.euler_to_quat(*log.metadata.mounting_rpy_rad)
+        self.c_mount = transform.quat_to_dcm(q_mount)
+        n_s = M.N_STATE
+
+        self.tau_sigma = cfg.time_offset_sigma_s if cfg.estimate_time_offset else 1e-9
+        self.scale = _state_scale(noise, prior, cfg, self.tau_sigma)
+        self.inv_scale = 1.0 / self.scale
+        p0 = _initial_covariance(prep, noise, prior, cfg, self.tau_sigma)
+        self.s_perm = self.scale[:n_s]
+        self.P = p0 * np.outer(self.inv_scale[:n_s], self.inv_scale[:n_s])
+        self.x = np.zeros(n_s)
+
+        self.bg = prior.mean[0:3].copy()
+        self.kg = prior.mean[3:12].reshape(3, 3).copy()
+        self.ba = prior.mean[12:15].copy()
+        self.ka = prior.mean[15:24].reshape(3, 3).copy()
+        self.ggm = np.zeros(3)
+        self.agm = np.zeros(3)
+        self.lat, self.lon, self.h = float(prep.lat[0]), float(prep.lon[0]), float(prep.h[0])
+        self.vel = prep.vel[0].copy()
+        self.quat = prep.quat[0].copy()
+
+        self.n_ep = prep.bounds.size
+        self.hist = EkfHistory.allocate(self.n_ep - 1, n_s, M.STATE_NAMES[:n_s])
+        self.use = {"position": cfg.use_position, "velocity": cfg.use_velocity,
+                    "theta": cfg.use_theta, "va": cfg.use_va}
+        self.stats = {k: {"accepted": 0, "rejected": 0, "first_rejections_s": [],
+                          "nis_sum": 0.0, "skipped_mems_gap": 0, "skipped_reference_gap": 0}
+                      for k in OBS_TYPES}
+        self.gate2 = cfg.gate_sigma**2
+        self.n_updates = 0
+        # a MEMS gap restarts the mechanization at the next epoch with a reference
+        self.restart, self.restarts = False, 0
+
+    def propagate(self, i: int) -> _Interval:
+        """Steps 1-2 over the interval ending at epoch i: the MEMS increments corrected with
+        the current coefficients and mechanized from the nominal state; the scaled covariance
+        and the state propagated, and the augmented covariance with the interval's temporary
+        noise states and the velocity error at its start."""
+        cfg, prep, noise = self.cfg, self.prep, self.noise
+        n_s, n_a = M.N_STATE, M.N_AUG
+        inv_scale, s_perm = self.inv_scale, self.s_perm
+        mt = prep.mems.time_s
         ka_, kb_ = int(prep.bounds[i - 1]), int(prep.bounds[i])
-        dts = mdt[ka_:kb_ + 1]                       # (m + 1,) for samples ka_ .. kb_
+        dts = prep.mems.dt_s[ka_:kb_ + 1]            # (m + 1,) for samples ka_ .. kb_
         if np.any(dts[1:] <= 0):
             raise MemscalError(f"MEMS time stamps not increasing near t = {mt[ka_]:.3f} s")
-        tp0 = _time.perf_counter()
         # 1. corrected increments and mechanization
-        cth = correct(mth[ka_:kb_ + 1], bg + ggm, kg, dts)
-        cdv = correct(mdv[ka_:kb_ + 1], ba + agm, ka, dts)
+        cth = correct(prep.mems.dtheta_rad[ka_:kb_ + 1], self.bg + self.ggm, self.kg, dts)
+        cdv = correct(prep.mems.dvel_m_s[ka_:kb_ + 1], self.ba + self.agm, self.ka, dts)
         t_int = mt[ka_:kb_ + 1]
         dt_i = float(t_int[-1] - t_int[0])
-        gap = bool(np.any(mgap[ka_ + 1:kb_ + 1]))
-        state0 = strapdown.NavState(float(t_int[0]), lat, lon, h, vel, quat)
+        gap = bool(np.any(prep.mems.gap[ka_ + 1:kb_ + 1]))
+        state0 = strapdown.NavState(float(t_int[0]), self.lat, self.lon, self.h, self.vel,
+                                    self.quat)
         sol = strapdown.integrate(state0, t_int, cth, cdv, vertical="free")
         kin = M.IntervalKinematics(dts[1:], sol.quat_bn, cth[1:], cdv[1:], sol.lat_rad,
                                    sol.height_m, sol.vel_ned_m_s)
@@ -675,10 +713,11 @@ def _filter_pass(log: CalibrationLog, cfg: EkfConfig, factory: CoefficientSet | 
         qd[M.REF_DV, M.REF_DV] = np.diag(q_vs)
         qd[M.REF_DATT, M.REF_DATT] = np.diag(q_as)
         phi_s = phi * inv_scale[:n_s, None] * s_perm[None, :]
+        P = self.P
         dv_start_cross = P[M.DV, :] @ phi_s.T        # Cov(dv at the start, x at the end)
         dv_start_cov = P[M.DV, M.DV].copy()
-        P = phi_s @ P @ phi_s.T + qd * np.outer(inv_scale[:n_s], inv_scale[:n_s])
-        x = phi @ x
+        self.P = P = phi_s @ P @ phi_s.T + qd * np.outer(inv_scale[:n_s], inv_scale[:n_s])
+        self.x = phi @ self.x
         # augmented covariance with the interval's temporary noise states
         pa = np.zeros((n_a, n_a))
         pa[:n_s, :n_s] = P
@@ -696,37 +735,42 @@ def _filter_pass(log: CalibrationLog, cfg: EkfConfig, factory: CoefficientSet | 
         pa[:n_s, M.DV_START] = dv_start_cross.T
         pa[M.DV_START, M.DV_START] = dv_start_cov
         xs = np.zeros(n_a)
-        xs[:n_s] = x * inv_scale[:n_s]
-        tp1 = _time.perf_counter()
-        t_prop += tp1 - tp0
+        xs[:n_s] = self.x * inv_scale[:n_s]
+        return _Interval(i, float(t_int[-1]), dt_i, gap, cth, cdv, sums, phi_v, phi_att,
+                         float(sol.lat_rad[-1]), float(sol.lon_rad[-1]),
+                         float(sol.height_m[-1]), sol.vel_ned_m_s[-1], sol.quat_bn[-1], pa, xs)
 
-        # 3. observations (physical H rows over the augmented state), processed as scalars
+    def observe(self, iv: _Interval) -> list:
+        """Step 3, the observations of the interval in OBS_TYPES order, as tuples
+        (type, z (3,), H (3, N_AUG) physical rows over the augmented state, white variances
+        r (3,)), z being MEMS minus reference. Counts the types a gap skips."""
+        cfg, prep, use, stats = self.cfg, self.prep, self.use, self.stats
+        i, gap = iv.i, iv.gap
+        lat_e, lon_e, h_e = iv.lat_e, iv.lon_e, iv.h_e
         obs = []
-        lat_e, lon_e, h_e = float(sol.lat_rad[-1]), float(sol.lon_rad[-1]), float(
-            sol.height_m[-1])
-        v_e = sol.vel_ned_m_s[-1]
-        q_e = sol.quat_bn[-1]
         ref_ok = bool(prep.ref_ok[i])
         for k in ("position", "velocity"):
             if use[k] and (gap or not ref_ok):
                 stats[k]["skipped_mems_gap" if gap else "skipped_reference_gap"] += 1
         # MEMS samples lost in this interval: its solution no longer follows the car, so no
-        # observation compares it; it restarts from the reference below
+        # observation compares it; it restarts from the reference in the feedback
         ref_ok = ref_ok and not gap
         if use["position"] and ref_ok:
             rm, rn = earth.principal_radii(lat_e)
             dlon = (lon_e - prep.lon[i] + np.pi) % (2.0 * np.pi) - np.pi
             z = np.array([(lat_e - prep.lat[i]) * (rm + h_e),
                           dlon * (rn + h_e) * np.cos(lat_e), -(h_e - prep.h[i])])
-            hm = np.zeros((3, n_a))
-            hm[:, M.DP] = eye3
-            hm[:, M.REF_DP] = -eye3
+            hm = np.zeros((3, M.N_AUG))
+            hm[:, M.DP] = _I3
+            hm[:, M.REF_DP] = -_I3
             obs.append(("position", z, hm, np.full(3, cfg.reference.pos.floor**2)))
         if use["velocity"] and ref_ok:
-            hm = np.zeros((3, n_a))
-            hm[:, M.DV] = eye3
-            hm[:, M.REF_DV] = -eye3
-            obs.append(("velocity", v_e - prep.vel[i], hm, np.full(3, cfg.reference.vel.floor**2)))
+            hm = np.zeros((3, M.N_AUG))
+            hm[:, M.DV] = _I3
+            hm[:, M.REF_DV] = -_I3
+            obs.append(("velocity", iv.v_e - prep.vel[i], hm,
+                        np.full(3, cfg.reference.vel.floor**2)))
+        dt_i, noise = iv.dt_i, self.noise
         gmf_g = (np.expm1(noise.gyro_gm_a * dt_i) / (noise.gyro_gm_a * dt_i)) * dt_i
         gmf_a = (np.expm1(noise.accel_gm_a * dt_i) / (noise.accel_gm_a * dt_i)) * dt_i
         inc_ref_ok = bool(prep.ref_imu_ok[i]) if prep.mode == "imu" else bool(
@@ -736,188 +780,249 @@ def _filter_pass(log: CalibrationLog, cfg: EkfConfig, factory: CoefficientSet | 
                 if use[k]:
                     stats[k]["skipped_mems_gap" if gap else "skipped_reference_gap"] += 1
         elif prep.mode == "imu":
-            if use["theta"]:
-                th_m = cth[1:].sum(axis=0)
-                hm = np.zeros((3, n_a))
-                hm[:, M.BG_GM] = np.diag(gmf_g)
-                hm[:, M.BG] = eye3 * dt_i
-                hm[:, M.KG] = np.kron(eye3, th_m[None, :])
-                hm[:, M.NU_G] = eye3
-                hm[:, M.REF_BG] = -c_mount.T * dt_i
-                r = cfg.reference.gyro_noise_rad_sqrt_s**2 * dt_i + cfg.theta_floor_rad**2
-                obs.append(("theta", th_m - prep.theta_ref[i], hm, np.full(3, r)))
-            if use["va"]:
-                va_m = cdv[1:].sum(axis=0)
-                hm = np.zeros((3, n_a))
-                hm[:, M.BA_GM] = np.diag(gmf_a)
-                hm[:, M.BA] = eye3 * dt_i
-                hm[:, M.KA] = np.kron(eye3, va_m[None, :])
-                hm[:, M.NU_A] = eye3
-                hm[:, M.REF_BA] = -c_mount.T * dt_i
-                r = cfg.reference.accel_noise_m_s_sqrt_s**2 * dt_i + cfg.va_floor_m_s**2
-                obs.append(("va", va_m - prep.va_ref[i], hm, np.full(3, r)))
+            obs += self._increments_imu(iv, gmf_g, gmf_a)
         else:
-            c_nb = sums["c_end"].T
-            if use["theta"]:
-                w0 = earth.angular_rate_in_ned(lat, h, vel)
-                w1 = earth.angular_rate_in_ned(lat_e, h_e, v_e)
-                q_mc = transform.quat_mult(transform.quat_mult(
-                    transform.quat_conj(quat), transform.quat_from_rotvec(
-                        0.5 * (w0 + w1) * dt_i)), q_e)
-                z = transform.quat_to_rotvec(transform.quat_mult(
-                    transform.quat_conj(prep.q_change_ref[i]), q_mc))
-                e_i = M.euler_error_to_ned(prep.euler_ref[i])
-                e_p = M.euler_error_to_ned(prep.euler_ref[i - 1])
-                c_int_b = c_nb @ sums["c_int"]
-                hm = np.zeros((3, n_a))
-                hm[:, M.BG_GM] = c_int_b * (gmf_g / dt_i)[None, :]
-                hm[:, M.BG] = c_int_b
-                hm[:, M.KG] = c_nb @ sums["k_theta"]
-                hm[:, M.NU_G] = c_int_b / dt_i
-                hm[:, M.REF_DATT] = -c_nb @ (e_i - e_p / phi_att)
-                hm[:, M.W_DATT] = -c_nb @ e_p / phi_att
-                obs.append(("theta", z, hm, np.full(3, cfg.theta_floor_rad**2)))
-            if use["va"]:
-                gc0 = _gravity_minus_coriolis(lat, h, vel)
-                gc1 = _gravity_minus_coriolis(lat_e, h_e, v_e)
-                dv_sf_m = v_e - vel - 0.5 * (gc0 + gc1) * dt_i
-                # exact: dv(i) - dv(i-1) - (ref_dv(i) - ref_dv(i-1)); the error of the
-                # trapezoidal gravity/Coriolis term (~ 2 g / R dp_D dt) is neglected
-                hm = np.zeros((3, n_a))
-                hm[:, M.DV] = eye3
-                hm[:, M.DV_START] = -eye3
-                hm[:, M.REF_DV] = -(1.0 - 1.0 / phi_v) * eye3
-                hm[:, M.W_DV] = -eye3 / phi_v
-                obs.append(("va", dv_sf_m - prep.dv_sf_ref[i], hm,
-                            np.full(3, cfg.va_floor_m_s**2)))
-        t_e = float(t_int[-1])
-        for name, z, hm, rdiag in obs:
+            obs += self._increments_derived(iv, gmf_g)
+        # the time offset enters each row as the bias tau du it makes over the interval
+        for _, _, hm, _ in obs:
             hm[:, M.TAU.start] = hm[:, M.BG] @ prep.du_g[i] + hm[:, M.BA] @ prep.du_a[i]
+        return obs
+
+    def _increments_imu(self, iv: _Interval, gmf_g, gmf_a) -> list:
+        """Z_Theta and Z_Va against the reference IMU's increments (rotated into MEMS axes)."""
+        cfg, prep, use, c_mount, dt_i = self.cfg, self.prep, self.use, self.c_mount, iv.dt_i
+        obs = []
+        if use["theta"]:
+            th_m = iv.cth[1:].sum(axis=0)
+            hm = np.zeros((3, M.N_AUG))
+            hm[:, M.BG_GM] = np.diag(gmf_g)
+            hm[:, M.BG] = _I3 * dt_i
+            hm[:, M.KG] = np.kron(_I3, th_m[None, :])
+            hm[:, M.NU_G] = _I3
+            hm[:, M.REF_BG] = -c_mount.T * dt_i
+            r = cfg.reference.gyro_noise_rad_sqrt_s**2 * dt_i + cfg.theta_floor_rad**2
+            obs.append(("theta", th_m - prep.theta_ref[iv.i], hm, np.full(3, r)))
+        if use["va"]:
+            va_m = iv.cdv[1:].sum(axis=0)
+            hm = np.zeros((3, M.N_AUG))
+            hm[:, M.BA_GM] = np.diag(gmf_a)
+            hm[:, M.BA] = _I3 * dt_i
+            hm[:, M.KA] = np.kron(_I3, va_m[None, :])
+            hm[:, M.NU_A] = _I3
+            hm[:, M.REF_BA] = -c_mount.T * dt_i
+            r = cfg.reference.accel_noise_m_s_sqrt_s**2 * dt_i + cfg.va_floor_m_s**2
+            obs.append(("va", va_m - prep.va_ref[iv.i], hm, np.full(3, r)))
+        return obs
+
+    def _increments_derived(self, iv: _Interval, gmf_g) -> list:
+        """Z_Theta and Z_Va from each side's own states: the body rotation over the interval
+        and the NED velocity change less gravity and Coriolis, from the nominal state at the
+        interval start to the MEMS solution at its end."""
+        cfg, prep, use, i, dt_i = self.cfg, self.prep, self.use, iv.i, iv.dt_i
+        lat, h, vel = self.lat, self.h, self.vel
+        phi_v, phi_att = iv.phi_v, iv.phi_att
+        c_nb = iv.sums["c_end"].T
+        obs = []
+        if use["theta"]:
+            w0 = earth.angular_rate_in_ned(lat, h, vel)
+            w1 = earth.angular_rate_in_ned(iv.lat_e, iv.h_e, iv.v_e)
+            q_mc = transform.quat_mult(transform.quat_mult(
+                transform.quat_conj(self.quat), transform.quat_from_rotvec(
+                    0.5 * (w0 + w1) * dt_i)), iv.q_e)
+            z = transform.quat_to_rotvec(transform.quat_mult(
+                transform.quat_conj(prep.q_change_ref[i]), q_mc))
+            e_i = M.euler_error_to_ned(prep.euler_ref[i])
+            e_p = M.euler_error_to_ned(prep.euler_ref[i - 1])
+            c_int_b = c_nb @ iv.sums["c_int"]
+            hm = np.zeros((3, M.N_AUG))
+            hm[:, M.BG_GM] = c_int_b * (gmf_g / dt_i)[None, :]
+            hm[:, M.BG] = c_int_b
+            hm[:, M.KG] = c_nb @ iv.sums["k_theta"]
+            hm[:, M.NU_G] = c_int_b / dt_i
+            hm[:, M.REF_DATT] = -c_nb @ (e_i - e_p / phi_att)
+            hm[:, M.W_DATT] = -c_nb @ e_p / phi_att
+            obs.append(("theta", z, hm, np.full(3, cfg.theta_floor_rad**2)))
+        if use["va"]:
+            gc0 = _gravity_minus_coriolis(lat, h, vel)
+            gc1 = _gravity_minus_coriolis(iv.lat_e, iv.h_e, iv.v_e)
+            dv_sf_m = iv.v_e - vel - 0.5 * (gc0 + gc1) * dt_i
+            # exact: dv(i) - dv(i-1) - (ref_dv(i) - ref_dv(i-1)); the error of the
+            # trapezoidal gravity/Coriolis term (~ 2 g / R dp_D dt) is neglected
+            hm = np.zeros((3, M.N_AUG))
+            hm[:, M.DV] = _I3
+            hm[:, M.DV_START] = -_I3
+            hm[:, M.REF_DV] = -(1.0 - 1.0 / phi_v) * _I3
+            hm[:, M.W_DV] = -_I3 / phi_v
+            obs.append(("va", dv_sf_m - prep.dv_sf_ref[i], hm,
+                        np.full(3, cfg.va_floor_m_s**2)))
+        return obs
+
+    def update(self, iv: _Interval, obs: list) -> None:
+        """Step 3 continued: the observations as gated sequential scalars on the interval's
+        augmented covariance and state (in place); per-type counts and NIS sums, and the
+        history row's normalized innovations and rejection flags."""
+        cfg, hist, k = self.cfg, self.hist, iv.i - 1
+        for name, z, hm, rdiag in obs:
             col = OBS_TYPES.index(name) * 3
-            st = stats[name]
-            ni = hist.normalized_innovation[i - 1, col:col + 3]
-            rej = hist.rejected[i - 1, col:col + 3]
-            acc, nis = _sequential_update(pa, xs, hm * scale[None, :], z, rdiag, gate2, ni, rej)
+            st = self.stats[name]
+            ni = hist.normalized_innovation[k, col:col + 3]
+            rej = hist.rejected[k, col:col + 3]
+            acc, nis = _sequential_update(iv.pa, iv.xs, hm * self.scale[None, :], z, rdiag,
+                                          self.gate2, ni, rej)
             st["accepted"] += acc
             st["nis_sum"] += nis
-            n_updates += acc
+            self.n_updates += acc
             n_rej = 3 - acc
             if n_rej:
                 st["rejected"] += n_rej
                 if len(st["first_rejections_s"]) < cfg.first_rejections_kept:
-                    st["first_rejections_s"].append(t_e)
-        t_upd += _time.perf_counter() - tp1
+                    st["first_rejections_s"].append(iv.t_e)
 
-        # 4. feedback
-        P = 0.5 * (pa[:n_s, :n_s] + pa[:n_s, :n_s].T)
-        x = xs[:n_s] * s_perm
+    def feedback(self, iv: _Interval) -> None:
+        """Step 4: the navigation errors reset into the nominal state, bias and K residuals
+        folded into the coefficients, Gauss-Markov residuals into the drift estimates, those
+        error states zeroed; a restart from the reference after a MEMS gap; the history row."""
+        n_s, s_perm, noise, pa = M.N_STATE, self.s_perm, self.noise, iv.pa
+        lat_e, lon_e, h_e = iv.lat_e, iv.lon_e, iv.h_e
+        self.P = 0.5 * (pa[:n_s, :n_s] + pa[:n_s, :n_s].T)
+        self.x = x = iv.xs[:n_s] * s_perm
         psi, dp, dv = x[M.PSI], x[M.DP], x[M.DV]
         rm, rn = earth.principal_radii(lat_e)
-        lat = lat_e - dp[0] / (rm + h_e)
-        lon = lon_e - dp[1] / ((rn + h_e) * np.cos(lat_e))
-        h = h_e + dp[2]
-        vel = v_e - dv
-        quat = transform.quat_normalize(transform.quat_mult(
-            transform.quat_from_rotvec(-psi), q_e))
-        ggm = ggm * np.exp(-noise.gyro_gm_a * dt_i) + (eye3 + kg) @ x[M.BG_GM]
-        agm = agm * np.exp(-noise.accel_gm_a * dt_i) + (eye3 + ka) @ x[M.BA_GM]
-        bg, kg = M.fold_calibration(bg, kg, x[M.BG], x[M.KG].reshape(3, 3))
-        ba, ka = M.fold_calibration(ba, ka, x[M.BA], x[M.KA].reshape(3, 3))
+        self.lat = lat_e - dp[0] / (rm + h_e)
+        self.lon = lon_e - dp[1] / ((rn + h_e) * np.cos(lat_e))
+        self.h = h_e + dp[2]
+        self.vel = iv.v_e - dv
+        self.quat = transform.quat_normalize(transform.quat_mult(
+            transform.quat_from_rotvec(-psi), iv.q_e))
+        self.ggm = self.ggm * np.exp(-noise.gyro_gm_a * iv.dt_i) + (_I3 + self.kg) @ x[M.BG_GM]
+        self.agm = self.agm * np.exp(-noise.accel_gm_a * iv.dt_i) + (_I3 + self.ka) @ x[
+            M.BA_GM]
+        self.bg, self.kg = M.fold_calibration(self.bg, self.kg, x[M.BG], x[M.KG].reshape(3, 3))
+        self.ba, self.ka = M.fold_calibration(self.ba, self.ka, x[M.BA], x[M.KA].reshape(3, 3))
         x[: M.REF_BG.start] = 0.0
-        restart = restart or gap
-        if restart and prep.ref_ok[i]:
-            lat, lon, h, vel, quat, P = _restart_from_reference(prep, i, x, P, scale[:n_s])
-            restarts += 1
-            restart = False
-        # history
-        k = i - 1
-        hist.time_s[k] = t_e
-        hist.gyro_bias[k] = bg
-        hist.gyro_matrix[k] = kg.reshape(9)
-        hist.accel_bias[k] = ba
-        hist.accel_matrix[k] = ka.reshape(9)
-        hist.gyro_gm[k] = ggm
-        hist.accel_gm[k] = agm
-        hist.sigma[k] = np.sqrt(np.maximum(np.diag(P), 0.0)) * s_perm
+        self.restart = self.restart or iv.gap
+        if self.restart and self.prep.ref_ok[iv.i]:
+            self.lat, self.lon, self.h, self.vel, self.quat, self.P = _restart_from_reference(
+                self.prep, iv.i, x, self.P, self.scale[:n_s])
+            self.restarts += 1
+            self.restart = False
+        hist, k = self.hist, iv.i - 1
+        hist.time_s[k] = iv.t_e
+        hist.gyro_bias[k] = self.bg
+        hist.gyro_matrix[k] = self.kg.reshape(9)
+        hist.accel_bias[k] = self.ba
+        hist.accel_matrix[k] = self.ka.reshape(9)
+        hist.gyro_gm[k] = self.ggm
+        hist.accel_gm[k] = self.agm
+        hist.sigma[k] = np.sqrt(np.maximum(np.diag(self.P), 0.0)) * s_perm
         hist.nav_correction[k] = np.concatenate([psi, dp, dv])
         hist.reference_errors[k] = x[M.REF_BG.start:M.REF_DATT.stop]
-        frac = i / (n_ep - 1)
+
+    def result(self, t_wall: float, t_prop: float, t_upd: float,
+               applied_offset_s: float) -> EkfResult:
+        """The EkfResult of the pass: coefficients with the sigmas of the final covariance in
+        their own parametrization, the history and the report. t_wall: perf_counter at the
+        pass start; t_prop, t_upd: seconds spent propagating and updating."""
+        cfg, prep, prior, noise, log = self.cfg, self.prep, self.prior, self.noise, self.log
+        P, x, s_perm, stats, use = self.P, self.x, self.s_perm, self.stats, self.use
+        kg, ka, n_ep = self.kg, self.ka, self.n_ep
+        p_cal = P[M.CAL, M.CAL] * np.outer(s_perm[M.CAL], s_perm[M.CAL])
+        jac = M.calibration_jacobian(kg, ka)
+        cov = jac @ p_cal @ jac.T
+        cov = 0.5 * (cov + cov.T)
+        sig = np.sqrt(np.maximum(np.diag(cov), 0.0))
+        wall = _time.perf_counter() - t_wall
+        span = float(prep.t[-1] - prep.t[0])
+        gating = {}
+        for k in OBS_TYPES:
+            st = stats[k]
+            gating[k] = {"used": use[k], "accepted": st["accepted"], "rejected": st["rejected"],
+                         "first_rejections_s": st["first_rejections_s"],
+                         "skipped_mems_gap": st["skipped_mems_gap"],
+                         "skipped_reference_gap": st["skipped_reference_gap"],
+                         "mean_nis": st["nis_sum"] / st["accepted"] if st["accepted"] else None}
+        cal_names = M.CAL_COEFFICIENT_NAMES
+        cfg_dict = asdict(cfg)
+        declared = log.metadata.extra.get("clock", {}).get("mems", {}).get(
+            "offset_s", log.metadata.mems_time_offset_s)
+        report = {
+            "ekf": {
+                "method": "error-state EKF, feedback mode (Chernodarov et al. 2022, sec. III)",
+                "reference_increments": prep.mode,
+                "prior_source": prior.source,
+                "defaults_used": prior.defaults_used + prep.defaults,
+                "start_s": float(prep.t[0]), "end_s": float(prep.t[-1]),
+                "update_epochs": int(n_ep - 1), "scalar_updates": int(self.n_updates),
+                "gate_sigma": cfg.gate_sigma, "gating": gating,
+                "run_time_s": wall, "propagation_s": t_prop, "update_s": t_upd,
+                "x_realtime": span / wall if wall > 0 else None,
+                "calibration_state_names": list(cal_names),
+                "calibration_covariance": cov,
+                "reference_imu_bias_estimate": {"gyro_rad_s": x[M.REF_BG],
+                                                "accel_m_s2": x[M.REF_BA]},
+                "reference_imu_bias_sigma": {
+                    "gyro_rad_s": np.sqrt(np.diag(P)[M.REF_BG]) * s_perm[M.REF_BG],
+                    "accel_m_s2": np.sqrt(np.diag(P)[M.REF_BA]) * s_perm[M.REF_BA]},
+                "final_gm_estimate": {"gyro_rad_s": self.ggm, "accel_m_s2": self.agm},
+                "config": cfg_dict,
+            },
+            "history": self.hist.downsampled(cfg.history_report_points),
+            "timing": _timing_report(log, prep, self.restarts),
+            "time_offset": {
+                "declared_s": declared,
+                "estimated_s": float(x[M.TAU][0]) + applied_offset_s,
+                "sigma_s": float(np.sqrt(P[M.TAU, M.TAU][0, 0]) * s_perm[M.TAU][0]),
+                "estimated": cfg.estimate_time_offset, "prior_sigma_s": self.tau_sigma,
+                "total_s": float(x[M.TAU][0]) + applied_offset_s + float(declared or 0.0),
+                "meaning": "t_mems + declared + estimated = t_reference for the same motion"},
+        }
+        little = too_little_determined(dict(zip(
+            M.CAL_COEFFICIENT_NAMES, (sig / np.maximum(prior.sigma, 1e-300)).tolist(),
+            strict=True)))
+        report["quality"] = assess(
+            {k: {"chi2": stats[k]["nis_sum"], "dim": stats[k]["accepted"]} for k in OBS_TYPES
+             if use[k]}, {k: gating[k] for k in OBS_TYPES if use[k]},
+            report["timing"]["warnings"], causes=[little] if little else None)
+        meta = log.metadata
+        coeffs = CoefficientSet(
+            gyro=SensorCoefficients(bias=self.bg, matrix=kg, bias_sigma=sig[0:3],
+                                    matrix_sigma=sig[3:12].reshape(3, 3),
+                                    gauss_markov=prior.gyro_gm, noise_density=noise.gyro_arw),
+            accel=SensorCoefficients(bias=self.ba, matrix=ka, bias_sigma=sig[12:15],
+                                     matrix_sigma=sig[15:24].reshape(3, 3),
+                                     gauss_markov=prior.accel_gm,
+                                     noise_density=noise.accel_vrw),
+            unit_serial=meta.unit_serial, imu_model=meta.imu_model, source_kind="ekf",
+            source_detail=(f"memscal EKF, {n_ep - 1} updates of {cfg.update_dt_s:g} s, "
+                           f"reference increments: {prep.mode}"),
+            report=report)
+        return EkfResult(coeffs, cov, cal_names, self.hist, report)
+
+
+def _filter_pass(log: CalibrationLog, cfg: EkfConfig, factory: CoefficientSet | None,
+                 report_progress, applied_offset_s: float) -> EkfResult:
+    """One pass of the filter over a log on the reference clock, whose MEMS stamps carry
+    ``applied_offset_s`` of time offset already estimated."""
+    t_wall = _time.perf_counter()
+    fp = _Pass(log, cfg, factory)
+    t_prop = t_upd = 0.0
+    last_prog = -1.0
+    report_progress("ekf", 0.0)
+    for i in range(1, fp.n_ep):
+        tp0 = _time.perf_counter()
+        iv = fp.propagate(i)
+        tp1 = _time.perf_counter()
+        fp.update(iv, fp.observe(iv))
+        t_prop += tp1 - tp0
+        t_upd += _time.perf_counter() - tp1
+        fp.feedback(iv)
+        frac = i / (fp.n_ep - 1)
         if frac - last_prog >= 0.02:
             report_progress("ekf", frac)
             last_prog = frac
-
-    # ---- result
-    p_cal = P[M.CAL, M.CAL] * np.outer(s_perm[M.CAL], s_perm[M.CAL])
-    jac = M.calibration_jacobian(kg, ka)
-    cov = jac @ p_cal @ jac.T
-    cov = 0.5 * (cov + cov.T)
-    sig = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    wall = _time.perf_counter() - t_wall
-    span = float(prep.t[-1] - prep.t[0])
-    gating = {}
-    for k in OBS_TYPES:
-        st = stats[k]
-        gating[k] = {"used": use[k], "accepted": st["accepted"], "rejected": st["rejected"],
-                     "first_rejections_s": st["first_rejections_s"],
-                     "skipped_mems_gap": st["skipped_mems_gap"],
-                     "skipped_reference_gap": st["skipped_reference_gap"],
-                     "mean_nis": st["nis_sum"] / st["accepted"] if st["accepted"] else None}
-    cal_names = M.CAL_COEFFICIENT_NAMES
-    cfg_dict = asdict(cfg)
-    report = {
-        "ekf": {
-            "method": "error-state EKF, feedback mode (Chernodarov et al. 2022, sec. III)",
-            "reference_increments": prep.mode,
-            "prior_source": prior.source,
-            "defaults_used": prior.defaults_used + prep.defaults,
-            "start_s": float(prep.t[0]), "end_s": float(prep.t[-1]),
-            "update_epochs": int(n_ep - 1), "scalar_updates": int(n_updates),
-            "gate_sigma": cfg.gate_sigma, "gating": gating,
-            "run_time_s": wall, "propagation_s": t_prop, "update_s": t_upd,
-            "x_realtime": span / wall if wall > 0 else None,
-            "calibration_state_names": list(cal_names),
-            "calibration_covariance": cov,
-            "reference_imu_bias_estimate": {"gyro_rad_s": x[M.REF_BG],
-                                            "accel_m_s2": x[M.REF_BA]},
-            "reference_imu_bias_sigma": {
-                "gyro_rad_s": np.sqrt(np.diag(P)[M.REF_BG]) * s_perm[M.REF_BG],
-                "accel_m_s2": np.sqrt(np.diag(P)[M.REF_BA]) * s_perm[M.REF_BA]},
-            "final_gm_estimate": {"gyro_rad_s": ggm, "accel_m_s2": agm},
-            "config": cfg_dict,
-        },
-        "history": hist.downsampled(cfg.history_report_points),
-        "timing": _timing_report(log, prep, restarts),
-        "time_offset": {
-            "declared_s": log.metadata.extra.get("clock", {}).get("mems", {}).get(
-                "offset_s", log.metadata.mems_time_offset_s),
-            "estimated_s": float(x[M.TAU][0]) + applied_offset_s,
-            "sigma_s": float(np.sqrt(P[M.TAU, M.TAU][0, 0]) * s_perm[M.TAU][0]),
-            "estimated": cfg.estimate_time_offset, "prior_sigma_s": tau_sigma,
-            "total_s": float(x[M.TAU][0]) + applied_offset_s + float(
-                log.metadata.extra.get("clock", {}).get("mems", {}).get(
-                    "offset_s", log.metadata.mems_time_offset_s) or 0.0),
-            "meaning": "t_mems + declared + estimated = t_reference for the same motion"},
-    }
-    little = too_little_determined(dict(zip(
-        M.CAL_COEFFICIENT_NAMES, (sig / np.maximum(prior.sigma, 1e-300)).tolist(),
-        strict=True)))
-    report["quality"] = assess(
-        {k: {"chi2": stats[k]["nis_sum"], "dim": stats[k]["accepted"]} for k in OBS_TYPES
-         if use[k]}, {k: gating[k] for k in OBS_TYPES if use[k]},
-        report["timing"]["warnings"], causes=[little] if little else None)
-    coeffs = CoefficientSet(
-        gyro=SensorCoefficients(bias=bg, matrix=kg, bias_sigma=sig[0:3],
-                                matrix_sigma=sig[3:12].reshape(3, 3),
-                                gauss_markov=prior.gyro_gm, noise_density=noise.gyro_arw),
-        accel=SensorCoefficients(bias=ba, matrix=ka, bias_sigma=sig[12:15],
-                                 matrix_sigma=sig[15:24].reshape(3, 3),
-                                 gauss_markov=prior.accel_gm, noise_density=noise.accel_vrw),
-        unit_serial=meta.unit_serial, imu_model=meta.imu_model, source_kind="ekf",
-        source_detail=(f"memscal EKF, {n_ep - 1} updates of {cfg.update_dt_s:g} s, reference "
-                       f"increments: {prep.mode}"),
-        report=report)
+    res = fp.result(t_wall, t_prop, t_upd, applied_offset_s)
     report_progress("done", 1.0)
-    return EkfResult(coeffs, cov, cal_names, hist, report)
+    return res
 
 
 def chi2_band(dof: int, runs: int, prob: float = 0.95) -> tuple[float, float]:
