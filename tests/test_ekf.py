@@ -377,6 +377,14 @@ def test_result_coefficients_history_and_report(bench, bench_result, tmp_path):
     hist = bench_result.history
     assert np.all(np.isfinite(hist.gyro_bias)) and hist.sigma.shape[1] == M.N_STATE
     assert np.allclose(hist.gyro_bias[-1], c.gyro.bias)
+    # the navigation corrections fed back at each epoch: a GKV-10-class unit drifts from
+    # the reference by microradians and centimetres per 1-s interval (they were all zero
+    # while the history took them after the reset)
+    corr = hist.nav_correction
+    rms = np.sqrt(np.mean(corr**2, axis=0))
+    assert np.all((1e-8 < rms[0:3]) & (rms[0:3] < 1e-4))          # psi, rad
+    assert np.all((1e-4 < rms[3:6]) & (rms[3:6] < 0.5))           # dp, m
+    assert np.all((1e-6 < rms[6:9]) & (rms[6:9] < 0.02))          # dv, m/s
     # sigmas shrink with time, the report keeps a downsampled copy
     assert np.all(hist.sigma[-1, M.BG] < hist.sigma[0, M.BG])
     down = c.report["history"]

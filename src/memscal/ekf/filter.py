@@ -887,6 +887,8 @@ class _Pass:
         self.P = 0.5 * (pa[:n_s, :n_s] + pa[:n_s, :n_s].T)
         self.x = x = iv.xs[:n_s] * s_perm
         psi, dp, dv = x[M.PSI], x[M.DP], x[M.DV]
+        # copied: the error states are zeroed below, and these are views of them
+        correction = np.concatenate([psi, dp, dv])
         rm, rn = earth.principal_radii(lat_e)
         self.lat = lat_e - dp[0] / (rm + h_e)
         self.lon = lon_e - dp[1] / ((rn + h_e) * np.cos(lat_e))
@@ -915,7 +917,7 @@ class _Pass:
         hist.gyro_gm[k] = self.ggm
         hist.accel_gm[k] = self.agm
         hist.sigma[k] = np.sqrt(np.maximum(np.diag(self.P), 0.0)) * s_perm
-        hist.nav_correction[k] = np.concatenate([psi, dp, dv])
+        hist.nav_correction[k] = correction
         hist.reference_errors[k] = x[M.REF_BG.start:M.REF_DATT.stop]
 
     def result(self, t_wall: float, t_prop: float, t_upd: float,
