@@ -6,7 +6,8 @@ of several lengths (each in its own process, so peak RSS is that run's own).
 For each length: simulate (not timed), write the log, then in a fresh process run exactly
 what ``memscal calibrate`` runs (streaming read, iSAM2 chunks, relinearization, write the
 coefficients file) and report wall time, peak RSS, and the solver's phase timings. Exits
-non-zero if the 1-hour run misses 10 s or 1.5 GB.
+non-zero if a drive of a length with a target (TARGETS: 1 h <= 4.5 s and 0.8 GB, 4 h <= 18 s
+and 1.2 GB) misses it.
 """
 
 from __future__ import annotations
@@ -33,6 +34,10 @@ print("BENCH " + json.dumps({"rc": rc, "wall_s": wall,
 """
 
 
+#: Driving hours -> (wall s, peak RSS MB) that the run must stay within.
+TARGETS = {1.0: (4.5, 800.0), 4.0: (18.0, 1200.0)}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -44,7 +49,7 @@ def main() -> int:
     from memscal.sim.drive import SimConfig, simulate
 
     rows = []
-    ok = True
+    met = {}
     with tempfile.TemporaryDirectory() as tmp:
         # warm the numba caches once so no run pays compilation
         warm = Path(tmp) / "warm.mcap"
@@ -66,11 +71,14 @@ def main() -> int:
             res.update({"driving_h": round(hours, 4), "log_mb": round(log.stat().st_size / 1e6,
                                                                        1)})
             rows.append(res)
-            if abs(hours - 1.0) < 1e-9:
-                ok &= res["wall_s"] < 10.0 and res["peak_rss_mb"] < 1536
+            target = TARGETS.get(round(hours, 4))
+            if target is not None:
+                res["target"] = {"wall_s": target[0], "peak_rss_mb": target[1]}
+                met[f"{hours:g} h"] = (res["wall_s"] <= target[0]
+                                       and res["peak_rss_mb"] <= target[1])
             print(json.dumps(res), flush=True)
-    print(json.dumps({"target_1h": "wall < 10 s, peak RSS < 1.5 GB", "met": ok}))
-    return 0 if ok else 1
+    print(json.dumps({"targets_met": met}))
+    return 0 if all(met.values()) else 1
 
 
 if __name__ == "__main__":
