@@ -40,7 +40,8 @@ def _pim(n_sub: int, omega_coriolis=None, state_parts=None):
         th, v, p = fx.coriolis_precompensated(th, v, p, dts, *state_parts)
     om, acc, dt = fx.pseudo_samples(th, v, p, dts)
     params = gtsam.PreintegrationParams(np.zeros(3) if state_parts is None
-                                        else state_parts[3][0])
+                                        else fx.gtsam_gravity(state_parts[3][0],
+                                                              state_parts[1][0]))
     if omega_coriolis is not None:
         params.setOmegaCoriolis(omega_coriolis)
     pim = gtsam.PreintegratedImuMeasurements(params, gtsam.imuBias.ConstantBias())
@@ -131,6 +132,17 @@ def test_the_earth_terms_gtsam_applies_are_compensated_exactly():
     change = gtsam.Rot3.Logmap(gtsam.Rot3(rel1 @ rel0.T))
     want = np.cross(d, rot.T @ fx.OMEGA_IE_E) * comp.deltaTij()
     assert np.linalg.norm(change - want) < 0.02 * np.linalg.norm(want), (change, want)
+    # the velocity turns with the attitude only through the body-axes deltas (the data and
+    # the Coriolis share the data carry, 2 w_b x v T): the centrifugal term stays in the
+    # navigation frame (it is in gtsam's gravity). Carried in the deltas, it turned with the
+    # attitude (1.7e-4 m/s here, 0.017 m/s^2 * 0.01 rad) and pinned it; 1e-5 m/s remain from
+    # gtsam's own Earth-rate terms.
+    t = comp.deltaTij()
+    body = v[0, -1] + 2.0 * rot.T @ np.cross(fx.OMEGA_IE_E, vel) * t
+    moved = a2.velocity() - a.velocity()
+    expected = (rot @ gtsam.Rot3.Expmap(d).matrix() - rot) @ body
+    centrifugal = np.linalg.norm(np.cross(fx.OMEGA_IE_E, np.cross(fx.OMEGA_IE_E, pos)))
+    assert np.linalg.norm(moved - expected) < 0.25 * centrifugal * 0.01 * t
 
 
 def test_the_imu_factor_predicts_the_true_next_keyframe():
@@ -142,7 +154,8 @@ def test_the_imu_factor_predicts_the_true_next_keyframe():
     rot, vel = [], []
     for k in range(n):
         pim = fx.imu_factor(k, m["w_sub"][k], m["a_sub"][k], m["dt_sub"][k],
-                            ref.gravity_e[k], 1e-6, 1e-5, 1e-8).preintegratedMeasurements()
+                            fx.gtsam_gravity(ref.gravity_e[k], ref.pos_e[k]), 1e-6, 1e-5,
+                            1e-8).preintegratedMeasurements()
         st = pim.predict(gtsam.NavState(gtsam.Rot3(ref.rot_be[k]), ref.pos_e[k],
                                         ref.vel_e[k]), gtsam.imuBias.ConstantBias())
         rot.append(gtsam.Rot3.Logmap(gtsam.Rot3(st.attitude().matrix().T

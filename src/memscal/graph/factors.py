@@ -23,7 +23,7 @@ JacobianFactor in a LinearContainerFactor. The paper's increment observations
 ``Theta_MEMS - Theta_ref = B_g dt`` and ``Va_MEMS - Va_ref = B_a dt`` are linear in B(k).
 
 Public names: X, V, B, C_KEY, RB_KEY, M_KEY, CAL_DIM, C_DIM, CAL_NAMES, C_NAMES, SL_TAU,
-pseudo_samples, imu_factor, drift_factors, reference_imu_factor, whitening,
+pseudo_samples, gtsam_gravity, imu_factor, drift_factors, reference_imu_factor, whitening,
 reference_bias_prior, pose_prior, reference_pose_gm_factors, reference_velocity_gm_factor,
 velocity_prior, relative_pose_factor, lever_arm_position, velocity_change_factor,
 calibration_prior, linear, S, standstill_pose_factor, standstill_velocity_factor,
@@ -152,11 +152,15 @@ def coriolis_precompensated(theta, vel, pos, dts, rot_be, pos_e, vel_e, gravity_
     """Sub-block deltas (as pseudo_samples takes them) adjusted for the Earth terms that
     gtsam's ImuFactor applies (PreintegrationParams omegaCoriolis: Earth rate, Coriolis and
     the centrifugal term), so that at the attitude, position and velocity the data were
-    prepared with (rot_be (K, 3, 3), pos_e, vel_e (K, 3), ECEF; gravity_e (K, 3)) the
-    factor predicts exactly what the data say (Earth rate and Coriolis removed per sample,
-    centrifugal in normal gravity), and away from them it follows the Earth terms'
-    dependence on the state. Without that the linear system takes the Earth rate as data
-    fixed in body axes.
+    prepared with (rot_be (K, 3, 3), pos_e, vel_e (K, 3), ECEF; gravity_e (K, 3) normal
+    gravity) the factor predicts exactly what the data say (Earth rate and Coriolis removed
+    per sample), and away from them it follows the Earth terms' dependence on the state.
+    Without that the linear system takes the Earth rate as data fixed in body axes. The
+    centrifugal term, which normal gravity holds and gtsam's second order subtracts again,
+    goes into gtsam's gravity (gtsam_gravity), not into the deltas: a body-axes term turns
+    with the attitude, and this one (0.034 m/s^2) pinned the attitude to its linearization
+    point (against GNSS alone the triads' common rotation looked observed, a car mounting
+    3 sigma off).
 
     gtsam's prediction depends on the preintegrated deltas alone, so the adjustment is
     found on a two-sample stand-in of each interval: first as NavState.coriolis writes it
@@ -174,10 +178,9 @@ def coriolis_precompensated(theta, vel, pos, dts, rot_be, pos_e, vel_e, gravity_
     frac = t / t[:, -1:]
     w_b = np.einsum("kji,j->ki", rot_be, OMEGA_IE_E) * big_t[:, None]
     c_b = np.einsum("kji,kj->ki", rot_be, np.cross(OMEGA_IE_E, vel_e))
-    z_b = np.einsum("kji,kj->ki", rot_be, np.cross(OMEGA_IE_E, np.cross(OMEGA_IE_E, pos_e)))
     th_end = theta[:, -1] + w_b
-    v_end = vel[:, -1] + (2.0 * c_b + z_b) * big_t[:, None]
-    p_end = pos[:, -1] + (c_b + 0.5 * z_b) * big_t[:, None] ** 2
+    v_end = vel[:, -1] + (2.0 * c_b) * big_t[:, None]
+    p_end = pos[:, -1] + c_b * big_t[:, None] ** 2
     rot_end, jr = _so3_exp_and_jr(theta[:, -1])
     jr_inv = np.linalg.inv(jr)
     r_want = rot_be @ rot_end
@@ -191,7 +194,7 @@ def coriolis_precompensated(theta, vel, pos, dts, rot_be, pos_e, vel_e, gravity_
     got_p = np.empty_like(p_want)
     for k, (r_k, p_k, v_k, g_k, a_k, o_k, d_k) in enumerate(zip(
             rot_be, pos_e, vel_e, gravity_e, acc, om, dt, strict=True)):
-        pk = gtsam.PreintegrationParams(g_k)
+        pk = gtsam.PreintegrationParams(gtsam_gravity(g_k, p_k))
         pk.setOmegaCoriolis(OMEGA_IE_E)
         pim = gtsam.PreintegratedImuMeasurements(pk, _ZERO_BIAS)
         pim.integrateMeasurement(a_k[0], o_k[0], d_k[0])
@@ -211,9 +214,17 @@ def coriolis_precompensated(theta, vel, pos, dts, rot_be, pos_e, vel_e, gravity_
             pos + (p_end - pos[:, -1])[:, None] * frac**2)
 
 
-def imu_factor(k: int, omegas, accs, dts, gravity_e, gyro_noise: float, accel_noise: float,
+def gtsam_gravity(gravity_e, pos_e):
+    """The gravity vector for gtsam's params: normal gravity plus the centrifugal term that
+    gtsam's second-order Coriolis subtracts again (pure gravitation, ECEF)."""
+    g = np.asarray(gravity_e, float)
+    return g + np.cross(OMEGA_IE_E, np.cross(OMEGA_IE_E, np.asarray(pos_e, float)))
+
+
+def imu_factor(k: int, omegas, accs, dts, gravity, gyro_noise: float, accel_noise: float,
                integration_sigma: float) -> gtsam.ImuFactor:
-    """gtsam ImuFactor between keyframes k and k+1 from pseudo-samples (see pseudo_samples).
+    """gtsam ImuFactor between keyframes k and k+1 from pseudo-samples (see pseudo_samples);
+    ``gravity``: gtsam's gravity vector (gtsam_gravity, ECEF, m/s^2).
 
     gtsam's own integration of the raw samples is first order in rotation (4e-6 rad per
     second at 20 Hz for a turning car: 0.8 deg/h). The pseudo-samples reproduce the exact
@@ -222,7 +233,7 @@ def imu_factor(k: int, omegas, accs, dts, gravity_e, gyro_noise: float, accel_no
     within the interval."""
     gyro_cov, accel_cov, int_cov = _noise_covariances(gyro_noise, accel_noise,
                                                       integration_sigma)
-    params = gtsam.PreintegrationParams(gravity_e)
+    params = gtsam.PreintegrationParams(gravity)
     params.setGyroscopeCovariance(gyro_cov)
     params.setAccelerometerCovariance(accel_cov)
     params.setIntegrationCovariance(int_cov)
@@ -311,13 +322,13 @@ def drift_factors(k0: int, lin: dict, lin_prev: dict, phi_a, phi_g, q_sigma, iv:
     return out
 
 
-def reference_imu_factor(k: int, omegas, accs, dts, gravity_e, gyro_noise: float,
+def reference_imu_factor(k: int, omegas, accs, dts, gravity, gyro_noise: float,
                          accel_noise: float, integration_sigma: float) -> gtsam.ImuFactor:
     """The paper's increment information (Z_Theta, Z_Va) done without counting the MEMS
     noise twice: the reference IMU's own preintegration factor on the same keyframe
     states, with its constant bias RB. Comparing it with the MEMS factor through the shared
     poses and velocities is what observes the MEMS errors."""
-    f = imu_factor(k, omegas, accs, dts, gravity_e, gyro_noise, accel_noise,
+    f = imu_factor(k, omegas, accs, dts, gravity, gyro_noise, accel_noise,
                    integration_sigma)
     return gtsam.ImuFactor(X(k), V(k), X(k + 1), V(k + 1), RB_KEY,
                            f.preintegratedMeasurements())

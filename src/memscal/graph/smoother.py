@@ -653,7 +653,8 @@ class Smoother:
             dt = m["dt"][j]
             if m["mems_ok"][j]:
                 add(fx.imu_factor(k, m["w_sub"][j], m["a_sub"][j], m["dt_sub"][j],
-                                  refk.gravity_e[j], pr.gyro_noise, pr.accel_noise,
+                                  fx.gtsam_gravity(refk.gravity_e[j], refk.pos_e[j]),
+                                  pr.gyro_noise, pr.accel_noise,
                                   pr.integration_sigma), "imu")
             if not cfg.use_increments:
                 continue
@@ -662,7 +663,9 @@ class Smoother:
                 # what carries the rotation from keyframe k to k+1 there
                 if m["rimu_ok"][j]:
                     add(fx.reference_imu_factor(k, m["rimu_w"][j], m["rimu_a"][j],
-                                                m["rimu_dt"][j], refk.gravity_e[j],
+                                                m["rimu_dt"][j],
+                                                fx.gtsam_gravity(refk.gravity_e[j],
+                                                                 refk.pos_e[j]),
                                                 cfg.reference.gyro_noise_rad_sqrt_s,
                                                 cfg.reference.accel_noise_m_s_sqrt_s,
                                                 pr.integration_sigma), "increments")
