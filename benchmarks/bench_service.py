@@ -15,7 +15,9 @@ processes, over Zenoh TCP loopback:
    status and fetch-latest-by-unit, all at once (closed loop: with N clients the median
    is about N / throughput); median, p99 and max round trip, requests per second overall;
 3. the same while ``--workers`` calibration jobs of that log are solving (GTSAM holds the
-   GIL in the workers, not in the service): the latencies must not collapse;
+   GIL in the workers, not in the service): the latencies must not collapse. A queue of
+   ``--queue-per-worker`` jobs per worker keeps every worker solving until the paced run
+   ends ("jobs solving throughout" checks it);
 4. paced, while the jobs still solve: each of the ``--clients`` sessions sends one query
    every 1/``--rate`` s (an onboard computer polling), so the latency is the service's
    answer time under that load, not the queue of a closed loop.
@@ -135,6 +137,48 @@ def _upload(client, path: Path, chunk: int, instance: str) -> dict:
             "total_mb_s": size / 1e6 / (t2 - t0), "sha256": done["sha256"]}
 
 
+def _children_cpu_s(pid: int) -> float:
+    """CPU time (user + system, s) so far of pid's child processes (the workers, started
+    from any of the service's threads): the live ones' own, plus what pid has collected of
+    those that ended (recycled workers)."""
+    import os
+
+    tick = os.sysconf("SC_CLK_TCK")
+
+    def fields(path: Path) -> list[str]:
+        return path.read_text().rsplit(")", 1)[1].split()
+
+    mine = fields(Path(f"/proc/{pid}/stat"))
+    total = (int(mine[13]) + int(mine[14])) / tick          # cutime + cstime
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            f = fields(stat)
+        except OSError:                   # ended meanwhile
+            continue
+        if int(f[1]) == pid:
+            total += (int(f[11]) + int(f[12])) / tick       # utime + stime
+    return total
+
+
+def _answer_buckets(client, instance: str) -> dict[str, int]:
+    """The service's read-answer histogram (memscal_read_answer_seconds): bound -> count."""
+    out = {}
+    for line in client.metrics(instance).splitlines():
+        if line.startswith("memscal_read_answer_seconds_bucket"):
+            out[line.split('le="', 1)[1].split('"', 1)[0]] = int(line.rsplit(" ", 1)[1])
+    return out
+
+
+def _service_p99_bound_ms(before: dict[str, int], after: dict[str, int]) -> float:
+    """The smallest histogram bound (ms) under which 99 % of the reads answered between two
+    scrapes took their time in the service."""
+    total = after["+Inf"] - before["+Inf"]
+    for bound in after:
+        if after[bound] - before.get(bound, 0) >= 0.99 * total:
+            return float("inf") if bound == "+Inf" else float(bound) * 1e3
+    return float("inf")
+
+
 def _rss_peak_mb(pid: int) -> float:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmHWM:"):
@@ -155,6 +199,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--clients", type=int, default=50)
     ap.add_argument("--requests", type=int, default=40, help="queries per client")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--worker-priority", choices=("idle", "nice"), default="idle",
+                    help="the service's worker_priority (docs/api.md)")
+    ap.add_argument("--queue-per-worker", type=int, default=6,
+                    help="jobs queued per worker for the loaded runs (enough that the "
+                         "workers are still solving when they end)")
     ap.add_argument("--rate", type=float, default=4.0,
                     help="queries per second per client in the paced run (default 4)")
     args = ap.parse_args(argv)
@@ -180,7 +229,8 @@ def main(argv: list[str] | None = None) -> int:
         unit = LogReader(log).metadata.unit_serial
     results = {}
     for chunk in (1 << 20, 8 << 20):
-        svc = ServiceProcess(tmp / f"data-{chunk}", instance="bench", workers=args.workers)
+        svc = ServiceProcess(tmp / f"data-{chunk}", instance="bench", workers=args.workers,
+                             config={"worker_priority": args.worker_priority})
         with svc, Client([svc.endpoint], timeout_s=120) as c:
             r = _upload(c, log, chunk, svc.instance)
             print(json.dumps({"upload": r}), flush=True)
@@ -195,28 +245,40 @@ def main(argv: list[str] | None = None) -> int:
             idle = _latency(svc.endpoint, args.clients, args.requests, job["id"], unit)
             print(json.dumps({"latency_idle": idle}), flush=True)
             results["latency_idle"] = idle
+            # a queue of jobs, so that every worker still solves at the end of the paced
+            # run however fast this machine calibrates the log
             solving = [c.submit_stored(r["sha256"], unit, instance=svc.instance)
-                       for _ in range(args.workers)]
+                       for _ in range(args.workers * args.queue_per_worker)]
             ok = False
-            for _ in range(600):   # both workers in their solve (past reading the log)
-                st = [c.status(j["id"]) for j in solving]
+            for _ in range(600):   # every worker in its solve (past reading the log)
+                st = [c.status(j["id"]) for j in solving[:args.workers]]
                 if all(s["state"] == "running" and s["phase"] == "smoothing" for s in st):
                     ok = True
                     break
                 time.sleep(0.1)
             busy = _latency(svc.endpoint, args.clients, args.requests, job["id"], unit)
+            cpu0, t0 = _children_cpu_s(svc.proc.pid), time.perf_counter()
+            hist0 = _answer_buckets(c, svc.instance)
             paced = _latency(svc.endpoint, args.clients, args.requests, job["id"], unit,
                              1.0 / args.rate)
-            st = [c.status(j["id"]) for j in solving]
+            # the part of the round trip spent inside the service
+            paced["service_p99_bound_ms"] = _service_p99_bound_ms(
+                hist0, _answer_buckets(c, svc.instance))
+            # the cores the workers used meanwhile: that they solved, not waited
+            paced["worker_cpu_cores"] = ((_children_cpu_s(svc.proc.pid) - cpu0)
+                                         / (time.perf_counter() - t0))
+            st = [c.status(j["id"])["state"] for j in solving]
             busy["jobs_solving_throughout"] = paced["jobs_solving_throughout"] = \
-                ok and all(s["state"] == "running" for s in st)
+                ok and st.count("running") == args.workers
+            busy["jobs_done_meanwhile"] = st.count("done")
             paced["per_client_rate_hz"] = args.rate
             print(json.dumps({"latency_solving": busy}), flush=True)
             print(json.dumps({"latency_solving_paced": paced}), flush=True)
             results["latency_solving"] = busy
             results["latency_solving_paced"] = paced
-            for j in solving:
-                c.wait(j["id"])
+            for j in reversed(solving):        # the queue is not needed past here
+                if c.status(j["id"])["state"] in ("queued", "running"):
+                    c.cancel(j["id"])
             results["service_rss_peak_mb"] = _rss_peak_mb(svc.proc.pid)
     u1, u8 = results["upload_1MiB"], results["upload_8MiB"]
     idle, busy = results["latency_idle"], results["latency_solving"]
@@ -236,7 +298,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"paced, {paced['clients']} clients at {args.rate:g} Hz each while the jobs solve: "
           f"median {paced['median_ms']:.1f} ms, p99 {paced['p99_ms']:.1f} ms, "
           f"{paced['requests_per_s']:.0f} req/s (jobs solving throughout: "
-          f"{paced['jobs_solving_throughout']})")
+          f"{paced['jobs_solving_throughout']}, workers using "
+          f"{paced['worker_cpu_cores']:.2f} cores; 99 % answered inside the service within "
+          f"{paced['service_p99_bound_ms']:g} ms)")
     print(f"service peak RSS {results['service_rss_peak_mb']:.0f} MB")
     print(json.dumps(results))
     return 0

@@ -423,6 +423,86 @@ def _run_two_instances(a, b, router, tmp_path):
         a.stop()
 
 
+def test_a_client_follows_instances_coming_and_going(tmp_path):
+    """Once a client has looked the instances up, liveliness subscribers keep its view: an
+    instance that starts later is read from, one that stops is dropped, with no further
+    lookup (each read then costs one round trip)."""
+    a = ServiceProcess(tmp_path / "a", instance="svc-a", config=SERVICE_CONFIG)
+    b = ServiceProcess(tmp_path / "b", instance="svc-b", config=SERVICE_CONFIG)
+    with plain_router() as router:
+        a.connect = b.connect = router
+        try:
+            b.start()          # b's key into the trust list, which a client reads once
+            b.stop()
+            a.start()
+            with Client([router]) as c:
+                wait_for(lambda: c.instances() == ["svc-a"], 15, "instance a")
+                assert c._live() == ["svc-a"] and c._seeded
+                b.start()
+                wait_for(lambda: c._live() == ["svc-a", "svc-b"], 15, "b by its token")
+                assert sorted(c._store_of) == ["svc-a", "svc-b"]
+                assert c.info("svc-b")["instance"] == "svc-b"
+                b.stop()
+                wait_for(lambda: c._live() == ["svc-a"], 15, "b's token gone")
+                assert "svc-b" not in c._store_of
+                assert c._seeded, "the view was never looked up again"
+        finally:
+            b.stop()
+            a.stop()
+
+
+def test_workers_run_under_the_configured_cpu_priority(tmp_path):
+    """worker_priority "idle": SCHED_IDLE (queries preempt solves at once); "nice": nice
+    10 above the service's own; anything else is refused at start."""
+    import os
+
+    from memscal.service.server import WORKER_NICE, _worker_preexec
+
+    for priority in ("idle", "nice"):
+        proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"],
+                                preexec_fn=_worker_preexec(priority))
+        try:
+            if priority == "idle":
+                assert os.sched_getscheduler(proc.pid) == os.SCHED_IDLE
+            else:
+                assert os.sched_getscheduler(proc.pid) == os.SCHED_OTHER
+                assert (os.getpriority(os.PRIO_PROCESS, proc.pid)
+                        == min(19, os.getpriority(os.PRIO_PROCESS, 0) + WORKER_NICE))
+        finally:
+            proc.kill()
+            proc.wait()
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"worker_priority": "fast"}')
+    r = cli("serve", "--data", str(tmp_path / "d"), "--config", str(bad))
+    assert r.returncode == 2 and "worker_priority must be one of idle, nice" in r.stderr
+
+
+def test_the_service_counts_its_read_answer_times(client, service, drive, log_path):
+    """The metrics histogram memscal_read_answer_seconds counts every read answered
+    (cumulative buckets up to +Inf = _count); the service's workers run SCHED_IDLE."""
+    import os
+
+    def counts():
+        text = client.metrics(service.instance)
+        return {line.split('le="')[1].split('"')[0]: int(line.rsplit(" ", 1)[1])
+                for line in text.splitlines()
+                if line.startswith("memscal_read_answer_seconds_bucket")}, text
+
+    job = client.submit(log_path, drive.log.metadata.unit_serial, chunk_bytes=CHUNK)
+    assert client.wait(job["id"], timeout_s=120)["state"] == "done"
+    before, _ = counts()
+    for _ in range(25):
+        client.status(job["id"])
+    after, text = counts()
+    assert after["+Inf"] - before["+Inf"] >= 25
+    values = list(after.values())
+    assert values == sorted(values), "buckets are cumulative"
+    assert f'memscal_read_answer_seconds_count{{instance="{service.instance}"}} ' \
+        f'{after["+Inf"]}' in text
+    pids = [p for p in service.worker_pids() if pid_alive(p)]
+    assert pids and all(os.sched_getscheduler(p) == os.SCHED_IDLE for p in pids)
+
+
 def test_second_service_on_the_same_data_is_refused(service):
     r = cli("serve", "--data", str(service.data_dir), "--listen",
             f"tcp/127.0.0.1:{free_port()}")

@@ -92,9 +92,13 @@ class Client:
         # the certificate the session presents also signs each query (who asks)
         self.identity = ClientIdentity.from_zenoh_config(zenoh_config_file)
         self.untrusted: set[str] = set()   # instances whose answers were dropped
-        self._store_of: dict[str, str] = {}  # instance -> its store (store tokens)
-        self._live_list: list[str] = []
-        self._live_at = 0.0
+        # the instances alive and their stores, kept by liveliness subscribers once looked
+        # up (_live): a read then costs one round trip, not three
+        self._tokens_lock = threading.Lock()
+        self._alive: set[str] = set()          # instance tokens seen, trusted or not
+        self._store_of: dict[str, str] = {}    # instance -> its store (store tokens)
+        self._watchers: list = []
+        self._seeded = False
         self.connect = list(connect or [DEFAULT_ENDPOINT])
         self.timeout_s = timeout_s
         self.instance = instance
@@ -107,6 +111,7 @@ class Client:
                                f"{', '.join(self.connect)}: {why}", "unreachable") from None
 
     def close(self) -> None:
+        self._watchers.clear()
         self.session.close()
 
     def __enter__(self) -> Client:
@@ -227,8 +232,8 @@ class Client:
                     ) -> list[dict]:
         """Successful replies of one instance per store, like ``_all``: instances sharing a
         store (memscal.service.stores) answer alike, so a cluster's every instance need not
-        be asked. The live instances and their stores come from liveliness tokens (looked
-        at every LIVE_CACHE_S, answered by Zenoh, not by the services); one instance of
+        be asked. The live instances and their stores come from liveliness tokens (``_live``:
+        answered by Zenoh, not by the services); one instance of
         each store is picked at random, so that the queries spread. An instance without a
         store token is a store of its own. Where a picked instance does not answer, every
         instance is asked."""
@@ -242,9 +247,13 @@ class Client:
         picks = [random.choice(g) for g in groups.values()]
         self.untrusted = set()
         sent = [self._send(key_of(p), params) for p in picks]
-        replies = [r for s in sent for r in self._collect(*s)]
-        if len(replies) < len(picks):            # one of them is gone: ask everyone
-            self._live_at = 0.0
+        answers = [self._collect(*s) for s in sent]
+        replies = [r for a in answers for r in a]
+        silent = [p for p, a in zip(picks, answers, strict=True) if not a]
+        if silent:                               # gone: look up again, ask everyone
+            with self._tokens_lock:
+                self._alive.difference_update(silent)
+            self._seeded = False
             return self._all(key_of(api.ANY), params)
         good = [b for ok, b in replies if ok]
         if good:
@@ -261,22 +270,55 @@ class Client:
                                "is `memscal serve` running?)", "no_service")
         return found[0]
 
-    #: Seconds a client keeps the live instances and their stores between two looks.
-    LIVE_CACHE_S = 2.0
-
     def _live(self) -> list[str]:
-        """The trusted instances alive (``instances``), and ``_store_of`` from the store
-        tokens, cached for LIVE_CACHE_S."""
-        if time.monotonic() - self._live_at > self.LIVE_CACHE_S:
-            self._live_list = self.instances()
+        """The trusted instances alive, with ``_store_of`` from the store tokens. Looked up
+        once (liveliness queries, answered by Zenoh), then kept current by liveliness
+        subscribers, so a read costs no extra round trip; looked up again where a picked
+        instance did not answer (``_each_store``). The first lookup comes before the
+        subscribers: a liveliness query right after a subscriber's declaration is answered
+        from the session's own token table, still empty then; the subscribers' history
+        adds what appeared between the two."""
+        if not self._seeded:
+            alive = {str(r.ok.key_expr).rsplit("/", 1)[-1]
+                     for r in self.session.liveliness().get(api.INSTANCE_TOKENS, timeout=5.0)
+                     if r.ok is not None}
             stores = {}
             for r in self.session.liveliness().get(api.STORE_TOKENS, timeout=5.0):
                 if r.ok is not None:
                     _, store, inst = str(r.ok.key_expr).rsplit("/", 2)
                     stores[inst] = store
-            self._store_of = stores
-            self._live_at = time.monotonic()
-        return self._live_list
+            with self._tokens_lock:
+                self._alive |= alive
+                self._store_of.update(stores)
+            self._seeded = True
+        if not self._watchers:
+            for keys, on in ((api.INSTANCE_TOKENS, self._on_instance_token),
+                             (api.STORE_TOKENS, self._on_store_token)):
+                self._watchers.append(self.session.liveliness().declare_subscriber(
+                    keys, on, history=True))
+        with self._tokens_lock:
+            return sorted(i for i in self._alive if i in self.trust.instances)
+
+    def _on_instance_token(self, sample) -> None:
+        import zenoh
+
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self._tokens_lock:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                self._alive.discard(name)
+            else:
+                self._alive.add(name)
+
+    def _on_store_token(self, sample) -> None:
+        import zenoh
+
+        _, store, inst = str(sample.key_expr).rsplit("/", 2)
+        with self._tokens_lock:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                if self._store_of.get(inst) == store:
+                    del self._store_of[inst]
+            else:
+                self._store_of[inst] = store
 
     # ------------------------------------------------------------------ instances
     def instances(self) -> list[str]:

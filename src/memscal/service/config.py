@@ -23,6 +23,8 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 #: (upload, submit, cancel its own jobs), operate (cancel any job).
 ROLES = ("reader", "submitter", "operator")
 MIB = 1 << 20
+#: Values of ServiceConfig.worker_priority.
+WORKER_PRIORITIES = ("idle", "nice")
 
 
 @dataclass
@@ -32,6 +34,11 @@ class ServiceConfig:
     connect: list[str] | None = None       # None: the zenoh_config file's, else none
     zenoh_config: str | None = None        # Zenoh JSON5 file (TLS, ACL, routers)
     workers: int = 1                       # jobs solving at once (GTSAM uses ~1 core each)
+    # CPU priority of the workers against the service's own threads: "idle" (Linux
+    # SCHED_IDLE: any other task preempts a solve at once, so queries wait for no solve;
+    # a solve then gets only the CPU nothing else wants), or "nice" (nice 10: solves keep
+    # about a tenth of a busy core, queries may wait a scheduler tick behind them)
+    worker_priority: str = "idle"
     max_queue: int = 100                   # queued + running jobs accepted
     max_chunk_bytes: int = 8 * MIB         # one upload chunk (< Zenoh max_message_size)
     max_upload_bytes: int = 4096 * MIB     # one log
@@ -86,6 +93,9 @@ class ServiceConfig:
             if not isinstance(v, int | float) or isinstance(v, bool) or not v > 0:
                 raise MemscalError(f"service configuration: {name} must be a number > 0 "
                                    f"(seconds), got {v!r}")
+        if self.worker_priority not in WORKER_PRIORITIES:
+            raise MemscalError(f"service configuration: worker_priority must be one of "
+                               f"{', '.join(WORKER_PRIORITIES)}, got {self.worker_priority!r}")
         for name in ("store", "blobs", "metrics_listen"):
             v = getattr(self, name)
             if v is not None and (not isinstance(v, str) or not v):

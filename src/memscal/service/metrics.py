@@ -8,16 +8,22 @@ Public names: ServiceStats, MetricsServer, render.
 
 from __future__ import annotations
 
+import bisect
 import threading
 from collections.abc import Callable
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 from memscal.errors import MemscalError
 
+#: Upper bounds (s) of the answer-time histogram's buckets: a read answered from the cache
+#: takes well under a millisecond, a status/fetch target is 20 ms at the 99th percentile.
+ANSWER_BUCKETS_S = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
+
 
 class ServiceStats:
     """What this instance did since it started: finished jobs and their run times (s),
-    failed jobs, upload bytes acknowledged."""
+    failed jobs, upload bytes acknowledged, and the time from a read request's arrival in
+    the service to its reply being handed to Zenoh (s, histogram over ANSWER_BUCKETS_S)."""
 
     def __init__(self):
         self._lock = threading.Lock()
@@ -25,6 +31,14 @@ class ServiceStats:
         self.job_seconds = 0.0
         self.failures = 0
         self.upload_bytes = 0
+        self.answer_counts = [0] * (len(ANSWER_BUCKETS_S) + 1)    # the last: above all
+        self.answer_seconds = 0.0
+
+    def answered(self, seconds: float) -> None:
+        i = bisect.bisect_left(ANSWER_BUCKETS_S, seconds)
+        with self._lock:
+            self.answer_counts[i] += 1
+            self.answer_seconds += seconds
 
     def finished(self, seconds: float) -> None:
         with self._lock:
@@ -56,6 +70,7 @@ def render(instance: str, states: dict[str, int], running_here: int,
     with stats._lock:
         finished, seconds = stats.jobs_finished, stats.job_seconds
         failures, upload = stats.failures, stats.upload_bytes
+        counts, answer_s = list(stats.answer_counts), stats.answer_seconds
     lines += [
         "# HELP memscal_queue_depth Jobs queued or running in the store.",
         "# TYPE memscal_queue_depth gauge",
@@ -72,7 +87,17 @@ def render(instance: str, states: dict[str, int], running_here: int,
         f"memscal_upload_bytes_total{inst} {upload}",
         "# HELP memscal_job_failures_total Jobs this instance ended as failed.",
         "# TYPE memscal_job_failures_total counter",
-        f"memscal_job_failures_total{inst} {failures}"]
+        f"memscal_job_failures_total{inst} {failures}",
+        "# HELP memscal_read_answer_seconds Time from a read request's arrival (status, "
+        "result, latest, history, jobs, units, compare) to its reply.",
+        "# TYPE memscal_read_answer_seconds histogram"]
+    cumulative = 0
+    for bound, n in zip((*ANSWER_BUCKETS_S, "+Inf"), counts, strict=True):
+        cumulative += n
+        lines.append(f"memscal_read_answer_seconds_bucket"
+                     f"{_labels(instance=instance, le=str(bound))} {cumulative}")
+    lines += [f"memscal_read_answer_seconds_count{inst} {cumulative}",
+              f"memscal_read_answer_seconds_sum{inst} {answer_s:.6f}"]
     return "\n".join(lines) + "\n"
 
 

@@ -40,6 +40,7 @@ import sys
 import threading
 import time
 import traceback
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
@@ -61,19 +62,27 @@ _PR_SET_PDEATHSIG = 1
 _BAD_SEVERITIES = ("fatal", "error")
 
 
-#: Workers run this much nicer than the service: on a busy machine the Zenoh session's
-#: threads get the CPU first, the solves take what is left.
+#: Nice value of workers with worker_priority "nice".
 WORKER_NICE = 10
 
 
-def _worker_preexec() -> None:
-    """preexec_fn of a worker: lower priority; SIGKILL when the service thread that started
-    it dies."""
-    os.nice(WORKER_NICE)
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
-    except OSError:
-        pass  # not Linux: the worker still stops on a broken stdout pipe
+def _worker_preexec(priority: str) -> Callable[[], None]:
+    """preexec_fn of a worker: its CPU priority (ServiceConfig.worker_priority; "idle"
+    falls back to "nice" where SCHED_IDLE is unavailable); SIGKILL when the service thread
+    that started it dies."""
+    def preexec() -> None:
+        if priority == "idle" and hasattr(os, "SCHED_IDLE"):
+            try:
+                os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+            except OSError:
+                os.nice(WORKER_NICE)
+        else:
+            os.nice(WORKER_NICE)
+        try:
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+        except OSError:
+            pass  # not Linux: the worker still stops on a broken stdout pipe
+    return preexec
 
 
 #: Room above max_chunk_bytes in the transport's largest message: the request's key,
@@ -127,13 +136,13 @@ class _Worker:
     """A long-lived worker process (``python -m memscal.service.worker --serve``): job specs
     on its stdin, one at a time; its stderr (tracebacks) goes to ``log_path``."""
 
-    def __init__(self, log_path: Path):
+    def __init__(self, log_path: Path, priority: str):
         self.log_path = log_path
         with open(log_path, "ab") as err:
             self.proc = subprocess.Popen(
                 [sys.executable, "-m", "memscal.service.worker", "--serve"],
                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err,
-                preexec_fn=_worker_preexec)
+                preexec_fn=_worker_preexec(priority))
         self.run: _Running | None = None
         self.retiring = False            # announced it exits after its job: no next job
         self.monitor: threading.Thread | None = None
@@ -455,7 +464,7 @@ class Service:
     def _spawn(self) -> _Worker:
         logs = self.data / "logs"
         logs.mkdir(exist_ok=True)
-        w = _Worker(logs / "workers.log")
+        w = _Worker(logs / "workers.log", self.cfg.worker_priority)
         w.monitor = threading.Thread(target=self._monitor, args=(w,), daemon=True,
                                      name=f"worker-{w.proc.pid}")
         w.monitor.start()
@@ -652,8 +661,12 @@ class Service:
         # reads from the store take well under a millisecond: answered on Zenoh's own
         # thread (a hand-over to the pool cost more than the answer); uploads, submits and
         # cancels, which may take seconds (a finish validates the whole log), go to the pool
-        if str(query.key_expr).rsplit("/", 1)[-1] in queries.INLINE_REQUESTS:
+        what = str(query.key_expr).rsplit("/", 1)[-1]
+        if what in queries.INLINE_REQUESTS:
+            t0 = time.perf_counter()
             self._answer(query)
+            if what in queries.CACHED_READS:
+                self.stats.answered(time.perf_counter() - t0)
         else:
             self._pool.submit(self._answer, query)
 
