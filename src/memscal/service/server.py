@@ -31,6 +31,7 @@ Public names: Service.
 from __future__ import annotations
 
 import ctypes
+import gc
 import hashlib
 import json
 import os
@@ -263,6 +264,11 @@ class Service:
                                f"{'' if listen else self.cfg.zenoh_config}, connect "
                                f"{connect or '-'}): {why}") from None
         self._expire_uploads()
+        # what is alive now (modules, configuration, the session) lives as long as the
+        # service: frozen, the cyclic collector never walks it again. A full collection of
+        # it takes ~20 ms with the GIL held, a stall of every query in flight
+        gc.collect()
+        gc.freeze()
         self._queryable = self.session.declare_queryable(api.key(self.instance, "**"),
                                                          self._on_query)
         self._token = self.session.liveliness().declare_token(
