@@ -20,10 +20,14 @@ processes, over Zenoh TCP loopback:
    ends ("jobs solving throughout" checks it);
 4. paced, while the jobs still solve: each of the ``--clients`` sessions sends one query
    every 1/``--rate`` s (an onboard computer polling), so the latency is the service's
-   answer time under that load, not the queue of a closed loop.
+   answer time under that load, not the queue of a closed loop; the sessions spread over
+   ``--processes`` processes. Beside the round trip, the service's own histogram
+   (memscal_read_answer_seconds) gives the bound under which 99 % of the reads spent
+   their time in the service, and the workers' CPU use shows that they solved meanwhile.
 
 Prints one JSON line per measurement and a summary. Peak RSS of the service process is
-read from /proc (VmHWM).
+read from /proc (VmHWM). Every process runs on this machine: on 2 cores the clients, the
+service and the solves share them, which the round trip includes.
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
+#: Client processes the sessions are spread over (``--processes``).
 PROCESSES = 5
 
 
@@ -88,8 +93,8 @@ def _load(endpoint: str, sessions: int, requests: int, job: str, unit: str,
 
 
 def _latency(endpoint: str, clients: int, requests: int, job: str, unit: str,
-             period_s: float = 0.0) -> dict:
-    per = [clients // PROCESSES + (i < clients % PROCESSES) for i in range(PROCESSES)]
+             period_s: float = 0.0, processes: int = PROCESSES) -> dict:
+    per = [clients // processes + (i < clients % processes) for i in range(processes)]
     procs = [subprocess.Popen([sys.executable, __file__, "--child", endpoint, str(n),
                                str(requests), job, unit, str(period_s)], stdin=subprocess.PIPE,
                               stdout=subprocess.PIPE, text=True) for n in per if n]
@@ -199,6 +204,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--clients", type=int, default=50)
     ap.add_argument("--requests", type=int, default=40, help="queries per client")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--processes", type=int, default=PROCESSES,
+                    help="client processes the paced run's sessions are spread over "
+                         f"(default {PROCESSES}; --clients: one session per process, as "
+                         "separate onboard computers)")
     ap.add_argument("--worker-priority", choices=("idle", "nice"), default="idle",
                     help="the service's worker_priority (docs/api.md)")
     ap.add_argument("--queue-per-worker", type=int, default=6,
@@ -260,7 +269,7 @@ def main(argv: list[str] | None = None) -> int:
             cpu0, t0 = _children_cpu_s(svc.proc.pid), time.perf_counter()
             hist0 = _answer_buckets(c, svc.instance)
             paced = _latency(svc.endpoint, args.clients, args.requests, job["id"], unit,
-                             1.0 / args.rate)
+                             1.0 / args.rate, args.processes)
             # the part of the round trip spent inside the service
             paced["service_p99_bound_ms"] = _service_p99_bound_ms(
                 hist0, _answer_buckets(c, svc.instance))
