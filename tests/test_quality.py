@@ -134,3 +134,26 @@ def test_a_result_that_is_the_prior_fails():
                                       **{f"d{i}": 0.3 for i in range(4)}})
     assert level == "info"
     assert too_little_determined({f"c{i}": 0.3 for i in range(24)}) is None
+
+
+def test_a_family_of_few_dimensions_is_flagged_only_where_chance_cannot_explain_it():
+    """Each verdict needs an effect (chi2/dim past 1.5 or 3) and significance (the chi2 past
+    its 99.9 % or 99.999 % point): a 6-dimensional family at chi2/dim 1.82 (p = 0.09)
+    passes; a thousand-dimensional one warns at 1.6 and fails at 3.1."""
+    from memscal.quality import assess
+
+    def verdict(c2: float, dim: int) -> str:
+        return assess({"reference_imu_bias_prior": {"chi2": c2, "dim": dim}})["verdict"]
+
+    assert verdict(1.82 * 6, 6) == "pass"
+    assert verdict(24.10, 6) == "warn"                # its 99.95 % point
+    assert verdict(34.67, 6) == "fail"                # its 99.9995 % point
+    assert verdict(1.6 * 24, 24) == "pass"            # p = 0.03 for 24 dimensions
+    assert verdict(1.6 * 1000, 1000) == "warn"
+    assert verdict(3.1 * 1000, 1000) == "fail"
+    # honest families of 6 and 24 dimensions: at most 0.1 % flagged (17 % and 5 % before)
+    rng = np.random.default_rng(3)
+    for dim in (6, 24):
+        draws = rng.chisquare(dim, 20000)
+        flagged = np.mean([verdict(c, dim) != "pass" for c in draws])
+        assert flagged < 0.002, (dim, flagged)

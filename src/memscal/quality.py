@@ -10,8 +10,13 @@ sits well below 1), so:
 
 - ``fail``: a family above FAIL_CHI2_PER_DIM (its errors are at least 1.7x what the model
   assumes: the sigmas are not to be trusted);
-- ``warn``: a family above WARN_CHI2_PER_DIM, or above its chi-square 99.9 % point where it
-  has few dimensions; a reference family below PESSIMISTIC_CHI2_PER_DIM (the reference
+- ``warn``: a family above WARN_CHI2_PER_DIM;
+- either only where the family's chi2 is also beyond its chi-square 99.999 % (fail) or
+  99.9 % point (warn): a ratio is an effect size, and a family of few dimensions (a
+  6-dimensional bias prior, the 24-dimensional calibration prior) passes 1.5 by chance
+  alone (in 17 % and 5 % of honest runs) where a family of thousands cannot. From about
+  100 dimensions (warn) and 20 (fail) the ratio decides;
+- ``warn`` also: a reference family below PESSIMISTIC_CHI2_PER_DIM (the reference
   reports larger errors than it has: sigmas pessimistic; not where the reference model was
   adapted to the residuals); more than GATE_WARN_FRACTION of
   a filter observation type rejected by its gate;
@@ -33,7 +38,7 @@ WARN_CHI2_PER_DIM = 1.5
 PESSIMISTIC_CHI2_PER_DIM = 0.3
 #: Fraction of a filter observation type's scalars rejected by the gate that is flagged.
 GATE_WARN_FRACTION = 0.01
-#: Families with fewer dimensions are judged by their chi-square 99.9 % point.
+#: Reference families with fewer dimensions are not judged pessimistic.
 MIN_DIM = 100
 
 REFERENCE_FAMILIES = ("reference_pose", "reference_velocity", "position", "velocity")
@@ -69,9 +74,14 @@ _CAUSES = {
 }
 
 
-def _chi2_999(dim: int) -> float:
-    """chi-square 99.9 % point (Wilson-Hilferty)."""
-    z = 3.090232
+#: Standard normal points of the significance a warning (99.9 %) and a failure (99.999 %)
+#: need besides their ratio.
+WARN_Z, FAIL_Z = 3.090232, 4.264891
+
+
+def _chi2_point(dim: int, z: float) -> float:
+    """The chi-square point of ``dim`` dimensions at the standard normal point z
+    (Wilson-Hilferty)."""
     return dim * (1.0 - 2.0 / (9.0 * dim) + z * math.sqrt(2.0 / (9.0 * dim))) ** 3
 
 
@@ -93,10 +103,11 @@ def assess(families: dict[str, dict], gating: dict[str, dict] | None = None,
         r = float(f["chi2"]) / dim
         per_dim[name] = r
         cause = _CAUSES.get(name, "")
-        if r > FAIL_CHI2_PER_DIM and dim >= 3:
+        chi2 = float(f["chi2"])
+        if r > FAIL_CHI2_PER_DIM and dim >= 3 and chi2 > _chi2_point(dim, FAIL_Z):
             level = 2
             reasons.append(f"{name}: chi2/dim {r:.2f} > {FAIL_CHI2_PER_DIM:g} ({cause})")
-        elif r > WARN_CHI2_PER_DIM or (dim < MIN_DIM and float(f["chi2"]) > _chi2_999(dim)):
+        elif r > WARN_CHI2_PER_DIM and chi2 > _chi2_point(dim, WARN_Z):
             level = max(level, 1)
             reasons.append(f"{name}: chi2/dim {r:.2f} above what its {dim} dimensions allow "
                            f"({cause})")
@@ -125,7 +136,8 @@ def assess(families: dict[str, dict], gating: dict[str, dict] | None = None,
             "thresholds": {"fail_chi2_per_dim": FAIL_CHI2_PER_DIM,
                            "warn_chi2_per_dim": WARN_CHI2_PER_DIM,
                            "pessimistic_chi2_per_dim": PESSIMISTIC_CHI2_PER_DIM,
-                           "gate_warn_fraction": GATE_WARN_FRACTION},
+                           "gate_warn_fraction": GATE_WARN_FRACTION,
+                           "warn_chi2_quantile": 0.999, "fail_chi2_quantile": 0.99999},
             "explanation": "chi2/dim per observation family at the solution; at most 1 "
                            "under a true model (families that absorb estimated states sit "
                            "below 1). fail: the sigmas are not to be trusted."}
