@@ -453,24 +453,32 @@ def test_a_client_follows_instances_coming_and_going(tmp_path):
 
 def test_workers_run_under_the_configured_cpu_priority(tmp_path):
     """worker_priority "idle": SCHED_IDLE (queries preempt solves at once); "nice": nice
-    10 above the service's own; anything else is refused at start."""
+    10 above the service's own; the worker takes it itself (the service starts it without
+    a preexec_fn, by vfork); anything else is refused at start."""
     import os
 
-    from memscal.service.server import WORKER_NICE, _worker_preexec
+    from memscal.service.worker import WORKER_NICE
 
     for priority in ("idle", "nice"):
-        proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"],
-                                preexec_fn=_worker_preexec(priority))
+        proc = subprocess.Popen([sys.executable, "-m", "memscal.service.worker", "--serve",
+                                 "--priority", priority, "--parent", str(os.getpid())],
+                                stdin=subprocess.PIPE)
         try:
-            if priority == "idle":
-                assert os.sched_getscheduler(proc.pid) == os.SCHED_IDLE
-            else:
-                assert os.sched_getscheduler(proc.pid) == os.SCHED_OTHER
-                assert (os.getpriority(os.PRIO_PROCESS, proc.pid)
-                        == min(19, os.getpriority(os.PRIO_PROCESS, 0) + WORKER_NICE))
+            want = ((os.SCHED_IDLE, None) if priority == "idle" else
+                    (os.SCHED_OTHER, min(19, os.getpriority(os.PRIO_PROCESS, 0) + WORKER_NICE)))
+
+            def taken(pid=proc.pid, want=want):
+                nice = os.getpriority(os.PRIO_PROCESS, pid)
+                return os.sched_getscheduler(pid) == want[0] and want[1] in (None, nice)
+
+            wait_for(taken, 10, f"the {priority} worker's priority")
         finally:
-            proc.kill()
-            proc.wait()
+            proc.stdin.close()
+            assert proc.wait(timeout=30) == 0          # stdin closed: it ends cleanly
+    # a worker whose service is already gone when it starts ends at once
+    orphan = subprocess.run([sys.executable, "-m", "memscal.service.worker", "--serve",
+                             "--parent", "1"], stdin=subprocess.PIPE, timeout=30)
+    assert orphan.returncode == 3
     bad = tmp_path / "bad.json"
     bad.write_text('{"worker_priority": "fast"}')
     r = cli("serve", "--data", str(tmp_path / "d"), "--config", str(bad))

@@ -30,7 +30,6 @@ Public names: Service.
 
 from __future__ import annotations
 
-import ctypes
 import gc
 import hashlib
 import json
@@ -41,7 +40,6 @@ import sys
 import threading
 import time
 import traceback
-from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
@@ -59,31 +57,7 @@ from memscal.service.metrics import MetricsServer, ServiceStats, render
 from memscal.service.sharedlogs import SharedLogStore
 from memscal.service.stores import STORE_ERRORS, instance_id, open_store
 
-_PR_SET_PDEATHSIG = 1
 _BAD_SEVERITIES = ("fatal", "error")
-
-
-#: Nice value of workers with worker_priority "nice".
-WORKER_NICE = 10
-
-
-def _worker_preexec(priority: str) -> Callable[[], None]:
-    """preexec_fn of a worker: its CPU priority (ServiceConfig.worker_priority; "idle"
-    falls back to "nice" where SCHED_IDLE is unavailable); SIGKILL when the service thread
-    that started it dies."""
-    def preexec() -> None:
-        if priority == "idle" and hasattr(os, "SCHED_IDLE"):
-            try:
-                os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-            except OSError:
-                os.nice(WORKER_NICE)
-        else:
-            os.nice(WORKER_NICE)
-        try:
-            ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
-        except OSError:
-            pass  # not Linux: the worker still stops on a broken stdout pipe
-    return preexec
 
 
 #: Room above max_chunk_bytes in the transport's largest message: the request's key,
@@ -139,11 +113,13 @@ class _Worker:
 
     def __init__(self, log_path: Path, priority: str):
         self.log_path = log_path
+        # no preexec_fn: the worker takes its priority and death signal itself, so that
+        # this starts it by vfork (a fork of the service holds the GIL ~20 ms)
         with open(log_path, "ab") as err:
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "memscal.service.worker", "--serve"],
-                stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err,
-                preexec_fn=_worker_preexec(priority))
+                [sys.executable, "-m", "memscal.service.worker", "--serve", "--priority",
+                 priority, "--parent", str(os.getpid())],
+                stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err)
         self.run: _Running | None = None
         self.retiring = False            # announced it exits after its job: no next job
         self.monitor: threading.Thread | None = None

@@ -8,13 +8,16 @@ worker talks to the service over its stdout, one JSON object per line:
 smoother estimate, SI, with 1-sigma), then ``{"done": {"coefficients": path, "compare":
 path | null}}`` or ``{"error": message}`` per job, with ``"recycle": true`` if the worker
 exits after it (memory held above RECYCLE_RSS_BYTES). Result files are written atomically into the
-spec's ``out_dir``. The worker dies with the service (PR_SET_PDEATHSIG, set by the service
-when it starts the process, and a broken stdout pipe).
+spec's ``out_dir``. ``--serve --priority idle|nice --parent PID``: the worker first takes
+its CPU priority (ServiceConfig.worker_priority) and dies with the service (PR_SET_PDEATHSIG,
+and a broken stdout pipe); set here rather than in a preexec_fn of the service, which would
+make the service fork() its whole address space with the GIL held (~20 ms with every
+query waiting) instead of vfork().
 
 Spec (JSON): job_id, kind ("calibrate" | "compare"), unit, log_path, options (see
 docs/api.md, submit), estimates_path (compare with a user's estimates) or null, out_dir.
 
-Public names: run_job, smoother_config, main.
+Public names: run_job, smoother_config, take_priority, die_with, main.
 """
 
 from __future__ import annotations
@@ -148,13 +151,50 @@ def _rss_bytes() -> int:
         return 0
 
 
+#: Nice value of workers with priority "nice".
+WORKER_NICE = 10
+_PR_SET_PDEATHSIG = 1
+
+
+def take_priority(priority: str) -> None:
+    """This process's CPU priority: "idle" (SCHED_IDLE: any other task preempts it at once;
+    "nice" where SCHED_IDLE is unavailable) or "nice" (WORKER_NICE above its own)."""
+    if priority == "idle" and hasattr(os, "SCHED_IDLE"):
+        try:
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+            return
+        except OSError:
+            pass
+    os.nice(WORKER_NICE)
+
+
+def die_with(parent_pid: int) -> None:
+    """SIGKILL for this process when the thread that started it ends (Linux); at once
+    where that parent is already gone."""
+    import ctypes
+    import signal
+
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+    except OSError:
+        return                       # not Linux: the worker still stops on a broken pipe
+    if os.getppid() != parent_pid:
+        os._exit(3)
+
+
 def main(argv: list[str] | None = None) -> int:
-    """``worker SPEC_JSON`` runs one job; ``worker --serve`` runs the specs that arrive on
-    stdin, one JSON line each, until stdin closes or the process holds more than
-    RECYCLE_RSS_BYTES after a job (the service then starts a fresh worker)."""
+    """``worker SPEC_JSON`` runs one job; ``worker --serve [--priority P] [--parent PID]``
+    runs the specs that arrive on stdin, one JSON line each, until stdin closes or the
+    process holds more than RECYCLE_RSS_BYTES after a job (the service then starts a fresh
+    worker)."""
     argv = sys.argv[1:] if argv is None else argv
     try:
         if argv and argv[0] == "--serve":
+            opts = dict(zip(argv[1::2], argv[2::2], strict=False))
+            if "--parent" in opts:
+                die_with(int(opts["--parent"]))
+            if "--priority" in opts:
+                take_priority(opts["--priority"])
             for line in sys.stdin:
                 if line.strip():
                     spec = json.loads(line)
