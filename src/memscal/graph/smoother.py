@@ -938,9 +938,6 @@ class Smoother:
             p = gtsam.ISAM2Params()
             p.setFactorization("QR")
             p.enableRelinearization = False
-            import os
-            if os.environ.get("MEMSCAL_NOCACHE"):
-                p.cacheLinearizedFactors = False
             self.isam = gtsam.ISAM2(p)
             self.kinds: list[str] = []
         chunk = self.cfg.chunk_keyframes
