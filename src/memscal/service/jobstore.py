@@ -137,9 +137,110 @@ class StoreReads:
     _NO_LIMIT: int | None = -1
     _ERRORS: tuple[type[Exception], ...] = (sqlite3.Error,)
 
+    #: the larger of two values, and the clause that locks selected rows for this
+    #: transaction while other instances' claims skip them
+    _GREATEST = "MAX"
+    _SKIP_LOCKED = ""
+
+    def _now(self, now: float | None = None) -> tuple[str, tuple]:
+        """The SQL of the present (UNIX s), or of ``now`` if given, and its arguments: here
+        the host's clock; PostgreSQL's store uses the database's."""
+        return self._P, (time.time() if now is None else float(now),)
+
     def _leased(self, instance: str | None) -> tuple[str, tuple]:
         """The condition (and its argument) that a job is leased by ``instance``, if given."""
         return ("", ()) if instance is None else (f" AND lease_owner={self._P}", (instance,))
+
+    def requeue_expired(self, max_attempts: int,
+                        now: float | None = None) -> tuple[list[str], list[str]]:
+        """Running jobs whose lease expired before ``now`` (UNIX seconds; default: the
+        store's present): queued again while they have had fewer than ``max_attempts``
+        runs, else failed. Returns (requeued ids, failed ids); safe to call from several
+        instances (each takes other jobs)."""
+        p, (now_sql, now_args) = self._P, self._now(now)
+        again, failed = [], []
+        with self._transaction() as db:
+            rows = db.execute(f"SELECT id, attempts, lease_owner FROM jobs WHERE "
+                              f"state='running' AND lease_expires_s < {now_sql} ORDER BY seq"
+                              + self._SKIP_LOCKED, now_args).fetchall()
+            for r in rows:
+                if r["attempts"] < max_attempts:
+                    db.execute(f"UPDATE jobs SET state='queued', phase={p}, lease_owner=NULL, "
+                               f"lease_expires_s=NULL WHERE id={p}",
+                               (lease_expired_phase(r["lease_owner"]), r["id"]))
+                    again.append(r["id"])
+                else:
+                    db.execute(f"UPDATE jobs SET state='failed', error={p}, finished_s="
+                               f"{now_sql}, lease_expires_s=NULL WHERE id={p}",
+                               (lease_expired_error(r["lease_owner"], max_attempts),
+                                *now_args, r["id"]))
+                    failed.append(r["id"])
+        return again, failed
+
+    def finish_job(self, job_id: str, unit: str, coefficients: str,
+                   compare: str | None, quality: dict | None = None,
+                   instance: str | None = None) -> bool:
+        """State done and the result row in one transaction, only if the job is still
+        running (a cancel that came first wins) and, if ``instance`` is given, leased by
+        it; returns whether it was stored. A result stored again replaces the old one and
+        its promotion."""
+        cond, arg = self._leased(instance)
+        p, (now_sql, now_args) = self._P, self._now()
+        with self._transaction() as db:
+            cur = db.execute(f"UPDATE jobs SET state='done', phase='done', fraction=1, "
+                             f"finished_s={now_sql}, lease_expires_s=NULL WHERE id={p} AND "
+                             f"state='running'" + cond, (*now_args, job_id, *arg))
+            if cur.rowcount == 0:
+                return False
+            db.execute(f"INSERT INTO results (job_id, unit, finished_s, coefficients, compare, "
+                       f"verdict, quality, weak) VALUES ({p},{p},{now_sql},{p},{p},{p},{p},{p}) "
+                       f"ON CONFLICT (job_id) DO UPDATE SET unit=EXCLUDED.unit, finished_s="
+                       f"EXCLUDED.finished_s, coefficients=EXCLUDED.coefficients, compare="
+                       f"EXCLUDED.compare, verdict=EXCLUDED.verdict, promoted=0, quality="
+                       f"EXCLUDED.quality, weak=EXCLUDED.weak",
+                       (job_id, unit, *now_args, coefficients, compare,
+                        *_result_columns(quality)))
+        return True
+
+    def end_job(self, job_id: str, state: str, error: str | None = None,
+                instance: str | None = None) -> bool:
+        """Set a final state (failed, cancelled) of a job still queued or running (and, if
+        ``instance`` is given, leased by it)."""
+        cond, arg = self._leased(instance)
+        p, (now_sql, now_args) = self._P, self._now()
+        return self._changed(f"UPDATE jobs SET state={p}, error={p}, finished_s={now_sql}, "
+                             f"lease_expires_s=NULL WHERE id={p} AND state IN ({p},{p})" + cond,
+                             (state, error, *now_args, job_id, *ACTIVE, *arg)) > 0
+
+    def requeue(self, job_id: str, instance: str | None = None) -> bool:
+        """A running job stopped by a clean service shutdown: queued again, the run not
+        counted as an attempt (only if leased by ``instance``, if given). Returns whether
+        it was queued again."""
+        cond, arg = self._leased(instance)
+        return self._changed(f"UPDATE jobs SET state='queued', phase='queued after shutdown', "
+                             f"attempts={self._GREATEST}(attempts-1, 0), lease_owner=NULL, "
+                             f"lease_expires_s=NULL WHERE id={self._P} AND state='running'"
+                             + cond, (job_id, *arg)) > 0
+
+    def retry_or_fail(self, job_id: str, max_attempts: int, why: str,
+                      instance: str | None = None) -> bool:
+        """A running job whose worker died without a report (killed, out of memory): queued
+        again while it has had fewer than max_attempts runs, else failed with ``why``
+        (only a job leased by ``instance``, if given). Returns whether it was queued
+        again."""
+        cond, arg = self._leased(instance)
+        p, (now_sql, now_args) = self._P, self._now()
+        with self._transaction() as db:
+            cur = db.execute(f"UPDATE jobs SET state='queued', phase={p}, lease_owner=NULL, "
+                             f"lease_expires_s=NULL WHERE id={p} AND state='running' AND "
+                             f"attempts < {p}" + cond,
+                             (f"queued again: {why}", job_id, max_attempts, *arg))
+            if cur.rowcount:
+                return True
+            db.execute(f"UPDATE jobs SET state='failed', error={p}, finished_s={now_sql}, "
+                       f"lease_expires_s=NULL WHERE id={p} AND state='running'" + cond,
+                       (f"{why} ({max_attempts} attempts)", *now_args, job_id, *arg))
+        return False
 
     def set_progress(self, job_id: str, phase: str, fraction: float,
                      partial: dict | None, instance: str | None = None) -> bool:
@@ -410,91 +511,7 @@ class JobStore(StoreReads):
                        "lease_owner=?", (time.time() + lease_s, job_id, instance))
         return cur.rowcount > 0
 
-    def requeue_expired(self, max_attempts: int,
-                        now: float | None = None) -> tuple[list[str], list[str]]:
-        """Running jobs whose lease expired before ``now`` (UNIX seconds; default: the
-        present): queued again while they have had fewer than ``max_attempts`` runs, else
-        failed. Returns (requeued ids, failed ids); safe to call from several processes."""
-        now = time.time() if now is None else now
-        again, failed = [], []
-        with self._transaction() as db:
-            rows = db.execute("SELECT id, attempts, lease_owner FROM jobs WHERE "
-                              "state='running' AND lease_expires_s < ? ORDER BY seq",
-                              (now,)).fetchall()
-            for r in rows:
-                if r["attempts"] < max_attempts:
-                    db.execute("UPDATE jobs SET state='queued', phase=?, lease_owner=NULL, "
-                               "lease_expires_s=NULL WHERE id=?",
-                               (lease_expired_phase(r["lease_owner"]), r["id"]))
-                    again.append(r["id"])
-                else:
-                    db.execute("UPDATE jobs SET state='failed', error=?, finished_s=?, "
-                               "lease_expires_s=NULL WHERE id=?",
-                               (lease_expired_error(r["lease_owner"], max_attempts), now,
-                                r["id"]))
-                    failed.append(r["id"])
-        return again, failed
-
     # ------------------------------------------------------------------ running jobs
-    def finish_job(self, job_id: str, unit: str, coefficients: str,
-                   compare: str | None, quality: dict | None = None,
-                   instance: str | None = None) -> bool:
-        """State done and the result row in one transaction, only if the job is still
-        running (a cancel that came first wins) and, if ``instance`` is given, leased by
-        it; returns whether it was stored."""
-        now = time.time()
-        cond, arg = self._leased(instance)
-        with self._transaction() as db:
-            cur = db.execute("UPDATE jobs SET state='done', phase='done', fraction=1, "
-                             "finished_s=?, lease_expires_s=NULL WHERE id=? AND "
-                             "state='running'" + cond, (now, job_id, *arg))
-            if cur.rowcount == 0:
-                return False
-            db.execute("INSERT OR REPLACE INTO results (job_id, unit, finished_s, "
-                       "coefficients, compare, verdict, quality, weak) VALUES "
-                       "(?,?,?,?,?,?,?,?)",
-                       (job_id, unit, now, coefficients, compare, *_result_columns(quality)))
-        return True
-
-    def end_job(self, job_id: str, state: str, error: str | None = None,
-                instance: str | None = None) -> bool:
-        """Set a final state (failed, cancelled) of a job still queued or running (and, if
-        ``instance`` is given, leased by it)."""
-        cond, arg = self._leased(instance)
-        cur = self._tx("UPDATE jobs SET state=?, error=?, finished_s=?, lease_expires_s=NULL "
-                       "WHERE id=? AND state IN (?,?)" + cond,
-                       (state, error, time.time(), job_id, *ACTIVE, *arg))
-        return cur.rowcount > 0
-
-    def requeue(self, job_id: str, instance: str | None = None) -> bool:
-        """A running job stopped by a clean service shutdown: queued again, the run not
-        counted as an attempt (only if leased by ``instance``, if given). Returns whether
-        it was queued again."""
-        cond, arg = self._leased(instance)
-        cur = self._tx("UPDATE jobs SET state='queued', phase='queued after shutdown', "
-                       "attempts=MAX(attempts-1, 0), lease_owner=NULL, lease_expires_s=NULL "
-                       "WHERE id=? AND state='running'" + cond, (job_id, *arg))
-        return cur.rowcount > 0
-
-    def retry_or_fail(self, job_id: str, max_attempts: int, why: str,
-                      instance: str | None = None) -> bool:
-        """A running job whose worker died without a report (killed, out of memory): queued
-        again while it has had fewer than max_attempts runs, else failed with ``why``
-        (only a job leased by ``instance``, if given). Returns whether it was queued
-        again."""
-        cond, arg = self._leased(instance)
-        with self._transaction() as db:
-            cur = db.execute("UPDATE jobs SET state='queued', phase=?, lease_owner=NULL, "
-                             "lease_expires_s=NULL WHERE id=? AND state='running' AND "
-                             "attempts < ?" + cond,
-                             (f"queued again: {why}", job_id, max_attempts, *arg))
-            if cur.rowcount:
-                return True
-            db.execute("UPDATE jobs SET state='failed', error=?, finished_s=?, "
-                       "lease_expires_s=NULL WHERE id=? AND state='running'" + cond,
-                       (f"{why} ({max_attempts} attempts)", time.time(), job_id, *arg))
-        return False
-
     def requeue_interrupted(self, max_attempts: int,
                             instance: str | None = None) -> tuple[list[str], list[str]]:
         """Jobs left ``running`` by a crash: queued again, or failed after max_attempts runs.

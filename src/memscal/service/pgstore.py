@@ -40,10 +40,7 @@ from memscal.service.jobstore import (
     QuotaError,
     StoreError,
     StoreReads,
-    _result_columns,
     _upload_dict,
-    lease_expired_error,
-    lease_expired_phase,
 )
 
 #: The database clock, UNIX seconds (the start of the current transaction).
@@ -167,6 +164,12 @@ class PgJobStore(StoreReads):
     arguments and returned dicts of JobStore."""
 
     _P = "%s"
+    _GREATEST = "GREATEST"
+    _SKIP_LOCKED = " FOR UPDATE SKIP LOCKED"
+
+    def _now(self, now: float | None = None) -> tuple[str, tuple]:
+        """The database's present (every instance judges leases by one clock), or ``now``."""
+        return (_NOW, ()) if now is None else ("%s::float8", (float(now),))
     _NO_LIMIT = None
     _ERRORS = (psycopg.Error,)
 
@@ -409,91 +412,7 @@ class PgJobStore(StoreReads):
                         f"state='running' AND lease_owner=%s",
                         (float(lease_s), job_id, instance)) > 0
 
-    def requeue_expired(self, max_attempts: int,
-                        now: float | None = None) -> tuple[list[str], list[str]]:
-        """Running jobs whose lease expired before ``now`` (UNIX seconds; default: the
-        database's present): queued again while they have had fewer than ``max_attempts``
-        runs, else failed. Returns (requeued ids, failed ids). Instances calling it at once
-        each take other jobs (SKIP LOCKED)."""
-        again, failed = [], []
-        with self._transaction() as db:
-            rows = db.execute(f"SELECT id, attempts, lease_owner FROM jobs WHERE "
-                              f"state='running' AND lease_expires_s < COALESCE(%s::float8, "
-                              f"{_NOW}) ORDER BY seq FOR UPDATE SKIP LOCKED", (now,)).fetchall()
-            for r in rows:
-                if r["attempts"] < max_attempts:
-                    db.execute("UPDATE jobs SET state='queued', phase=%s, lease_owner=NULL, "
-                               "lease_expires_s=NULL WHERE id=%s",
-                               (lease_expired_phase(r["lease_owner"]), r["id"]))
-                    again.append(r["id"])
-                else:
-                    db.execute(f"UPDATE jobs SET state='failed', error=%s, finished_s="
-                               f"COALESCE(%s::float8, {_NOW}), lease_expires_s=NULL WHERE "
-                               f"id=%s", (lease_expired_error(r["lease_owner"], max_attempts),
-                                          now, r["id"]))
-                    failed.append(r["id"])
-        return again, failed
-
     # ------------------------------------------------------------------ running jobs
-    def finish_job(self, job_id: str, unit: str, coefficients: str,
-                   compare: str | None, quality: dict | None = None,
-                   instance: str | None = None) -> bool:
-        """State done and the result row in one transaction, only if the job is still
-        running (a cancel that came first wins) and, if ``instance`` is given, leased by
-        it; returns whether it was stored."""
-        cond, arg = self._leased(instance)
-        with self._transaction() as db:
-            cur = db.execute(f"UPDATE jobs SET state='done', phase='done', fraction=1, "
-                             f"finished_s={_NOW}, lease_expires_s=NULL WHERE id=%s AND "
-                             f"state='running'" + cond, (job_id, *arg))
-            if cur.rowcount == 0:
-                return False
-            db.execute(f"INSERT INTO results (job_id, unit, finished_s, coefficients, compare, "
-                       f"verdict, quality, weak) VALUES (%s,%s,{_NOW},%s,%s,%s,%s,%s) ON "
-                       f"CONFLICT (job_id) DO UPDATE SET unit=EXCLUDED.unit, finished_s="
-                       f"EXCLUDED.finished_s, coefficients=EXCLUDED.coefficients, compare="
-                       f"EXCLUDED.compare, verdict=EXCLUDED.verdict, promoted=0, quality="
-                       f"EXCLUDED.quality, weak=EXCLUDED.weak",
-                       (job_id, unit, coefficients, compare, *_result_columns(quality)))
-        return True
-
-    def end_job(self, job_id: str, state: str, error: str | None = None,
-                instance: str | None = None) -> bool:
-        """Set a final state (failed, cancelled) of a job still queued or running (and, if
-        ``instance`` is given, leased by it)."""
-        cond, arg = self._leased(instance)
-        return self._tx(f"UPDATE jobs SET state=%s, error=%s, finished_s={_NOW}, "
-                        f"lease_expires_s=NULL WHERE id=%s AND state IN (%s,%s)" + cond,
-                        (state, error, job_id, *ACTIVE, *arg)) > 0
-
-    def requeue(self, job_id: str, instance: str | None = None) -> bool:
-        """A running job stopped by a clean service shutdown: queued again, the run not
-        counted as an attempt (only if leased by ``instance``, if given). Returns whether
-        it was queued again."""
-        cond, arg = self._leased(instance)
-        return self._tx("UPDATE jobs SET state='queued', phase='queued after shutdown', "
-                        "attempts=GREATEST(attempts-1, 0), lease_owner=NULL, "
-                        "lease_expires_s=NULL WHERE id=%s AND state='running'" + cond,
-                        (job_id, *arg)) > 0
-
-    def retry_or_fail(self, job_id: str, max_attempts: int, why: str,
-                      instance: str | None = None) -> bool:
-        """A running job whose worker died without a report: queued again while it has had
-        fewer than max_attempts runs, else failed with ``why`` (only a job leased by
-        ``instance``, if given). Returns whether it was queued again."""
-        cond, arg = self._leased(instance)
-        with self._transaction() as db:
-            cur = db.execute("UPDATE jobs SET state='queued', phase=%s, lease_owner=NULL, "
-                             "lease_expires_s=NULL WHERE id=%s AND state='running' AND "
-                             "attempts < %s" + cond,
-                             (f"queued again: {why}", job_id, max_attempts, *arg))
-            if cur.rowcount:
-                return True
-            db.execute(f"UPDATE jobs SET state='failed', error=%s, finished_s={_NOW}, "
-                       f"lease_expires_s=NULL WHERE id=%s AND state='running'" + cond,
-                       (f"{why} ({max_attempts} attempts)", job_id, *arg))
-        return False
-
     def requeue_interrupted(self, max_attempts: int,
                             instance: str | None = None) -> tuple[list[str], list[str]]:
         """Jobs left ``running`` by a crash: queued again, or failed after max_attempts runs.
