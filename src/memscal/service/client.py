@@ -322,18 +322,15 @@ class Client:
 
     # ------------------------------------------------------------------ instances
     def instances(self) -> list[str]:
-        """Ids of the trusted service instances alive (liveliness tokens; a token of an
-        instance not in the trust list is ignored)."""
-        names = []
-        self.untrusted = set()
-        for r in self.session.liveliness().get(api.INSTANCE_TOKENS, timeout=5.0):
-            if r.ok is not None:
-                name = str(r.ok.key_expr).rsplit("/", 1)[-1]
-                if name in self.trust.instances:
-                    names.append(name)
-                else:
-                    self.untrusted.add(name)
-        return sorted(set(names))
+        """Ids of the trusted service instances alive (the liveliness view of ``_live``; a
+        token of an instance not in the trust list is ignored and kept in ``untrusted``).
+        Not a liveliness query of its own: once the subscribers exist, such a query can be
+        answered from the session's token table before their history has filled it (seen
+        under load: no instance listed while one served)."""
+        live = self._live()
+        with self._tokens_lock:
+            self.untrusted = {i for i in self._alive if i not in self.trust.instances}
+        return live
 
     def info(self, instance: str | None = None) -> dict:
         return self._request(api.key(instance or self.instance or api.ANY, "info"))
