@@ -136,25 +136,6 @@ def test_assumed_model_that_fits_is_kept(misreported):
     assert rm["used"] == rm["assumed"]
 
 
-@pytest.mark.slow   # ~1 min on 2 busy cores; the default suite stays under 10 min
-def test_drift_model_from_the_log_when_the_prior_has_none():
-    """A factory document without a drift model (the unit's in-run drift is 0.02 deg/h and
-    0.02 mg, tau 600 s): the prior's default drift (capped at the document's bias sigmas,
-    0.4 deg/h and 0.1 mg) is refitted from the smoothed drift and its posterior, and moves
-    toward the truth (accelerometer sigma below half its start); a document with a drift
-    model keeps it. (Opt-in: its tau comes out short, see docs/smoother.md.)"""
-    sim = simulate_independent(IndependentConfig(seed=2, driving_s=900.0, stationary_s=120.0,
-                                                 factory_noise=False))
-    res = calibrate(sim.log, SmootherConfig(adapt_drift=True))
-    dm = res.report["drift_model"]
-    assert dm["adapted"] is True and dm["rounds"]
-    start, used = dm["assumed"]["accel_sigma_m_s2"][0], dm["used"]["accel_sigma_m_s2"][0]
-    assert used < 0.5 * start
-    kept = calibrate(simulate_independent(IndependentConfig(
-        seed=2, driving_s=300.0, stationary_s=60.0)).log, SmootherConfig(adapt_drift=True))
-    assert kept.report["drift_model"]["adapted"] is False
-
-
 def test_result_change_between_rounds():
     """The settling test of the adaptation: the shift of an estimate in its (new) sigmas and
     the relative change of a sigma, each the largest over the elements."""

@@ -1,5 +1,6 @@
 """The self-tuning options that ``memscal calibrate`` and ``memscal submit`` share: which
-parameter groups are estimated, auto-holding, and the reference-model adaptation
+parameter groups are estimated, auto-holding, the reference-model adaptation and the drift
+model's fit
 (docs/smoother.md). They become job options (strings and booleans, as the service takes
 them), which memscal.graph.config.tuning_fields turns into SmootherConfig fields.
 
@@ -29,6 +30,10 @@ def add_tuning_options(p) -> None:
                    help="fit the reference's error model (white and Gauss-Markov parts per "
                         "family) to the residuals and solve again: auto (default) when the "
                         "data contradict the assumed model, always, or never")
+    p.add_argument("--fit-drift", action="store_true",
+                   help="choose the MEMS drift model (Gauss-Markov sigma and tau per triad) "
+                        "by maximum likelihood where the prior gives none, instead of the "
+                        "default guess; ~1 min more per hour of log (docs/smoother.md)")
     p.add_argument("--vehicle", choices=VEHICLES,
                    help="the unit rides in a car: non-holonomic constraints (no lateral or "
                         "vertical velocity at the no-slip point) at every keyframe; against "
@@ -53,6 +58,8 @@ def tuning_options(args) -> dict:
         opts["auto_hold"] = True
     if args.adapt_reference:
         opts["adapt_reference_errors"] = args.adapt_reference
+    if getattr(args, "fit_drift", False):
+        opts["adapt_drift"] = True
     if getattr(args, "vehicle", None):
         opts["vehicle"] = args.vehicle
     if getattr(args, "nhc_point_m", None):

@@ -16,8 +16,8 @@ ADAPT_CHOICES = {"auto": "auto", "always": True, "never": False}
 
 def tuning_fields(options: dict) -> dict:
     """SmootherConfig fields of the self-tuning job options (estimate_groups: 'bias,scale',
-    auto_hold, adapt_reference_errors: auto | always | never, vehicle: car, nhc_point_m:
-    [x, y, z]); absent options are left out."""
+    auto_hold, adapt_reference_errors: auto | always | never, adapt_drift, vehicle: car,
+    nhc_point_m: [x, y, z]); absent options are left out."""
     from memscal.graph.groups import parse_groups
 
     out = {}
@@ -27,6 +27,8 @@ def tuning_fields(options: dict) -> dict:
         out["auto_hold"] = bool(options["auto_hold"])
     if "adapt_reference_errors" in options:
         out["adapt_reference_errors"] = ADAPT_CHOICES[options["adapt_reference_errors"]]
+    if "adapt_drift" in options:
+        out["adapt_drift"] = bool(options["adapt_drift"])
     if options.get("vehicle") is not None:
         out["vehicle"] = str(options["vehicle"])
     if options.get("nhc_point_m") is not None:
@@ -129,10 +131,10 @@ class SmootherConfig:
     reference: REF.ReferenceErrorModel = field(default_factory=REF.ReferenceErrorModel)
     adapt_reference_errors: bool | str = "auto"
     adapt_rounds: int = 4
-    # the MEMS drift's Gauss-Markov sigma and tau fitted the same way where the prior's drift
-    # model came from the defaults (no drift model in the factory document). Off by default:
-    # the fitted tau came out 20x short on 1-h drives (30-60 s for a 600 s drift), which
-    # made the biases over-confident (NEES 50-90 of 24); see docs/smoother.md
+    # the MEMS drift's Gauss-Markov sigma and tau chosen by maximum likelihood where the
+    # prior's drift model came from the defaults (memscal.graph.drift_fit). Off by default:
+    # on 10-min drives it made 2 of 10 results over-confident (NEES 46-52), and it costs
+    # ~70 s per hour of log; see docs/smoother.md
     adapt_drift: bool = False
     # the MEMS white noise densities (gyro, accelerometer) fitted the same way where neither
     # the factory document nor a standstill of the log gave them (memscal.noise.auto found

@@ -32,7 +32,7 @@ from motion. The fit is iterated with the solve (``Smoother.finish``) until its 
 correlation times change by less than ``ADAPT_TOLERANCE``.
 
 Public names: ADAPT_TOLERANCE, ADAPT_ABOVE_CHI2_PER_DIM, MIN_KEYFRAMES, FAMILIES, FamilyFit,
-fit_family, fit_all, fit_drift, draw_posterior, posterior_samples,
+fit_family, fit_all, draw_posterior, posterior_samples,
 reference_errors, to_config, model_of, changed, describe, step.
 """
 
@@ -278,42 +278,6 @@ def fit_all(est: gtsam.Values, m: dict, used: dict[str, bool], cfg,
         fit = fit_family(f, errs[f], runs, dt_s, [d[f] for d in draws])
         if fit is not None:
             out[f] = fit
-    return out
-
-
-def fit_drift(drift: np.ndarray, draws: list[gtsam.VectorValues], u: np.ndarray, lin,
-              gm_sigma: np.ndarray, dt_s: float) -> dict[str, FamilyFit]:
-    """The MEMS drift's Gauss-Markov sigma and tau per triad ("accel", "gyro") from the
-    smoothed per-interval drift (K, 6) [accel, gyro] and the posterior draws of B(k) and C
-    (the same EM step: the drift's second moments are the smoothed series' plus its
-    posterior covariance). The draws' drift, to first order in the corrections (memscal.
-    graph.smoother._drift_series): dd = (I + K^) dB - db - M vec(dK) - dtau (I + K^) du;
-    u (K, 66) the interval rows of memscal.graph.smoother._interval_rows (means of specific
-    force and rate, their rates of change, the matrices M). Normalized by the
-    current model's sigma gm_sigma (6,)."""
-    n = drift.shape[0]
-    runs = [(0, n)]
-    t_a, t_g = np.eye(3) + lin.ka, np.eye(3) + lin.kg
-    from memscal.graph.smoother import matrix_maps
-
-    m_aa, m_ag, m_gg = matrix_maps(u)
-    samples = []
-    for d in draws:
-        dc = d.at(fx.C_KEY)
-        db = np.array([d.at(fx.B(k)) for k in range(n)])       # (K, 6) [accel, gyro]
-        dka, dkg = dc[fx.SL_KA].reshape(3, 3), dc[fx.SL_KG].reshape(3, 3)
-        tau = float(dc[fx.SL_TAU][0])
-        acc = (db[:, :3] @ t_a.T - dc[fx.SL_BA] - m_aa @ dka.ravel() - m_ag @ dkg.ravel()
-               - tau * u[:, 6:9] @ t_a.T)
-        gyr = (db[:, 3:] @ t_g.T - dc[fx.SL_BG] - m_gg @ dkg.ravel()
-               - tau * u[:, 9:12] @ t_g.T)
-        samples.append(np.hstack([acc, gyr]) / gm_sigma)
-    norm = drift / gm_sigma
-    out = {}
-    for name, sl in (("accel", slice(0, 3)), ("gyro", slice(3, 6))):
-        fit = fit_family(name, norm[:, sl], runs, dt_s, [x[:, sl] for x in samples])
-        if fit is not None:
-            out[name] = fit
     return out
 
 

@@ -27,8 +27,8 @@ import numpy as np
 
 from memscal.coefficients import CoefficientSet
 from memscal.errors import MemscalError
+from memscal.graph import drift_fit, groups, problem, reference_fit
 from memscal.graph import factors as fx
-from memscal.graph import groups, problem, reference_fit
 from memscal.graph._kernels import interval_subdeltas, matrix_error_sensitivities
 from memscal.graph.config import SmootherConfig
 from memscal.graph.prior import CalibrationPrior
@@ -211,6 +211,21 @@ def _matrix_maps(dth, dv, dt, rel, lin) -> dict:
     gi = np.linalg.inv(g)
     return {"m_gg": (eye + lin.kg) @ b_g, "m_aa": (eye + lin.ka) @ gi @ w,
             "m_ag": (eye + lin.ka) @ gi @ (vk - vb @ b_g)}
+
+
+def drift_process(pr, dt: np.ndarray, lo: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The MEMS drift's Gauss-Markov transitions over intervals lo.. of lengths dt (s)
+    under prior pr: (phi_a (K, 3), phi_g (K, 3), process sigma (K, 6) [accel, gyro]); the
+    chain's first interval carries the stationary prior (phi 0, the full sigma)."""
+    # the step from interval k-1 to k spans the mean of their lengths
+    dtm = 0.5 * (dt + np.concatenate([dt[:1], dt[:-1]]))
+    phi_a = np.exp(-pr.gm_a_accel[None, :] * dtm[:, None])
+    phi_g = np.exp(-pr.gm_a_gyro[None, :] * dtm[:, None])
+    q = pr.gm_sigma[None, :] * np.sqrt(1.0 - np.hstack([phi_a, phi_g]) ** 2)
+    if lo == 0:
+        phi_a[0], phi_g[0] = 0.0, 0.0
+        q[0] = pr.gm_sigma
+    return phi_a, phi_g, np.maximum(q, 1e-15)
 
 
 def _differenced_cov(phi: np.ndarray, cov: np.ndarray,
@@ -626,20 +641,7 @@ class Smoother:
             return 2.0 * dt / tau / max(1.0, tau / cfg.keyframe_dt_s)
 
         n_int = n_kf - 1
-        ivs = {k: m[k] for k in _INTERVAL_KEYS}
-        # the step from interval k-1 to k spans the mean of their lengths
-        dtm = 0.5 * (m["dt"] + np.concatenate([m["dt"][:1], m["dt"][:-1]]))
-        phi_a = np.exp(-pr.gm_a_accel[None, :] * dtm[:, None])
-        phi_g = np.exp(-pr.gm_a_gyro[None, :] * dtm[:, None])
-        q = pr.gm_sigma[None, :] * np.sqrt(1.0 - np.hstack([phi_a, phi_g]) ** 2)
-        ks = lo + np.arange(n_int)
-        first = ks == 0                    # the chain's start: the stationary prior
-        phi_a[first], phi_g[first] = 0.0, 0.0
-        q[first] = pr.gm_sigma
-        d_prev = np.vstack([d_all[lo - 1:lo] if lo > 0 else np.zeros((1, 6)),
-                            d_all[lo:lo + n_int - 1]])
-        for f in fx.drift_factors(lo, ld, ld_prev, phi_a, phi_g, np.maximum(q, 1e-15), ivs,
-                                  u_prev, d_all[lo:lo + n_int], d_prev):
+        for f in self._drift_factors(lo, n_int, ld, ld_prev, m, u_prev, d_all):
             add(f, "drift")
         # one call for all B(k) (a per-key insert or update of a bias costs ~100 us in the
         # bindings' overload resolution)
@@ -685,6 +687,17 @@ class Smoother:
                                               + np.eye(3) * 1e-10),
                     "increments")
         return graph, values, kinds, _interval(m, n_int - 1)
+
+    def _drift_factors(self, lo: int, n_int: int, ld: dict, ld_prev: dict, m: dict,
+                       u_prev: np.ndarray | None, d_all: np.ndarray) -> list:
+        """The drift's Gauss-Markov factors of intervals lo..lo+n_int-1 under the prior's
+        drift model (fx.drift_factors)."""
+        phi_a, phi_g, q = drift_process(self.prior, m["dt"], lo)
+        d_prev = np.vstack([d_all[lo - 1:lo] if lo > 0 else np.zeros((1, 6)),
+                            d_all[lo:lo + n_int - 1]])
+        return fx.drift_factors(lo, ld, ld_prev, phi_a, phi_g, q,
+                                {k: m[k] for k in _INTERVAL_KEYS}, u_prev,
+                                d_all[lo:lo + n_int], d_prev)
 
     def _zero_biases(self, lo: int, hi: int) -> gtsam.Values:
         """Values holding B(lo) .. B(hi-1) at zero. Each bias is made once, as the chunks
@@ -979,11 +992,13 @@ class Smoother:
             self.progress("smoothing", 0.8 * frac if frac is not None else 0.0, est)
         return est
 
-    def _full_graph(self, lin: _Lin, init: gtsam.Values | None = None):
-        """The whole graph under corrections lin (one linearization of the data)."""
+    def _full_graph(self, lin: _Lin, init: gtsam.Values | None = None, m: dict | None = None):
+        """The whole graph under corrections lin (one linearization of the data; ``m``:
+        its measurements, where already made under lin)."""
         kf = self.kf
         n_int = kf.size - 1
-        m = self._measurements(kf, 0, n_int, lin)
+        if m is None:
+            m = self._measurements(kf, 0, n_int, lin)
         graph, values, kinds, _ = self._factors(kf, 0, n_int, lin, m, True, None,
                                                 lin.drift if lin.drift.shape[0] == n_int
                                                 else np.zeros((n_int, 6)), init)
@@ -1065,31 +1080,83 @@ class Smoother:
                 "gyro_tau_s": (1.0 / pr.gm_a_gyro).tolist(),
                 "from_defaults": list(self.prior.gm_from_defaults)}
 
-    def _adapt_drift(self, lin: _Lin, draws, rnd: int, how: str) -> float:
-        """One EM round for the drift model of the triads whose prior drift came from the
-        defaults (memscal.graph.reference_fit.fit_drift); returns the largest relative
-        change of a sigma or tau."""
-        pr = self.prior
-        fits = reference_fit.fit_drift(lin.drift, draws, self._u, lin, pr.gm_sigma,
-                                       self.cfg.keyframe_dt_s)
-        moved = 0.0
+    def _fit_drift(self, est, lin: _Lin) -> bool:
+        """The drift model of each triad whose prior drift came from the defaults, by
+        maximum likelihood (memscal.graph.drift_fit) on the graph linearized at ``est``;
+        True where one changed. Each search is recorded in self.drift_search."""
+        pr, dt = self.prior, np.diff(self.kf.time_s)
+        span_s = float(self.kf.time_s[-1] - self.kf.time_s[0])
+        changed = False
+        n_int = self.kf.size - 1
+        m = self._measurements(self.kf, 0, n_int, lin)
+        # everything but the drift factors is linearized once: only those change
+        graph, _, kinds, _ = self._full_graph(lin, init=est, m=m)
+        fixed = gtsam.NonlinearFactorGraph()
+        for i, kind in enumerate(kinds):
+            if kind != "drift":
+                fixed.add(graph.at(i))
+        del graph
+        linear_fixed = fixed.linearize(est)
+        ld = lin.as_dict()
+        d_all = lin.drift if lin.drift.shape[0] == n_int else np.zeros((n_int, 6))
         for name, sl, a_attr, from_default in (("accel", slice(0, 3), "gm_a_accel",
                                                 pr.gm_from_defaults[0]),
                                                ("gyro", slice(3, 6), "gm_a_gyro",
                                                 pr.gm_from_defaults[1])):
-            fit = fits.get(name)
-            if fit is None or not from_default:
+            if not from_default:
                 continue
-            old_s, old_tau = pr.gm_sigma[sl].copy(), 1.0 / getattr(pr, a_attr)
-            new_s = np.array([reference_fit.step(o, o * np.sqrt(fit.gm_var)) for o in old_s])
-            new_tau = np.array([reference_fit.step(t, fit.tau_s) for t in old_tau])
-            pr.gm_sigma[sl] = np.maximum(new_s, 1e-12)
-            setattr(pr, a_attr, 1.0 / new_tau)
-            moved = max(moved, float(np.max(np.abs(new_s - old_s) / np.maximum(new_s, old_s))),
-                        float(np.max(np.abs(new_tau - old_tau) / np.maximum(new_tau, old_tau))))
-        self.drift_rounds.append({"round": rnd + 1, "fits": reference_fit.describe(fits),
-                                  "model_change": moved, "moments_from": how})
-        return moved
+            sigma0, a0 = pr.gm_sigma.copy(), getattr(pr, a_attr).copy()
+            tau0 = float(1.0 / np.max(a0))
+
+            def evaluate(log2_s, log2_tau, sl=sl, a_attr=a_attr, sigma0=sigma0):
+                pr.gm_sigma = sigma0.copy()
+                pr.gm_sigma[sl] *= 2.0 ** log2_s
+                setattr(pr, a_attr, np.full(3, 2.0 ** -log2_tau))
+                gfg = gtsam.GaussianFactorGraph()
+                gfg.push_back(linear_fixed)
+                for f in self._drift_factors(0, n_int, ld, ld, m, None, d_all):
+                    gfg.push_back(f.linearize(est))
+                q = drift_process(pr, dt, 0)[2]
+                return (drift_fit.neg2_log_likelihood(gfg)
+                        + drift_fit.process_log_det(q[:, sl]))
+
+            t0 = time.perf_counter()
+            cache: dict = {}
+
+            def cached(log2_s, log2_tau, evaluate=evaluate, cache=cache):
+                key = (round(log2_s, 6), round(log2_tau, 6))
+                if key not in cache:
+                    cache[key] = evaluate(*key)
+                return cache[key]
+
+            tau_bounds = (np.log2(10.0 * self.cfg.keyframe_dt_s), np.log2(max(span_s, tau0)))
+            start = (0.0, round(float(np.log2(tau0)), 6))
+            (_, lt), best, _ = drift_fit.pattern_search(
+                cached, start, (drift_fit.SIGMA_RANGE, tau_bounds))
+            gain = cache[start] - best
+            use = gain >= drift_fit.LIKELIHOOD_GAIN_MIN
+            ls = 0.0
+            if use:
+                lo_s, hi_s = drift_fit.SIGMA_RANGE
+                grid = np.arange(lo_s, hi_s + 0.5)
+                ls = drift_fit.profile_sigma([(g, cached(g, lt)) for g in grid])
+            else:
+                lt = float(np.log2(tau0))
+            pr.gm_sigma = sigma0.copy()
+            if use:
+                pr.gm_sigma[sl] *= 2.0 ** ls
+                setattr(pr, a_attr, np.full(3, 2.0 ** -lt))
+            else:
+                setattr(pr, a_attr, a0)
+            changed |= use
+            self.drift_search.append({
+                "triad": name, "used": bool(use), "likelihood_gain": float(gain),
+                "sigma_factor": float(2.0 ** ls), "tau_s": float(2.0 ** lt),
+                "evaluations": [{"sigma_factor": 2.0 ** k[0], "tau_s": 2.0 ** k[1],
+                                 "neg2_log_likelihood_change": v - cache[start]}
+                                for k, v in cache.items()],
+                "seconds": time.perf_counter() - t0})
+        return changed
 
     def _adapt_noise(self, graph, est, kinds, m: dict, draws, rnd: int, how: str) -> float:
         """One EM round for the MEMS white noise densities that came from the defaults:
@@ -1288,10 +1355,9 @@ class Smoother:
         noise_assumed = {"gyro_rad_sqrt_s": self.prior.gyro_noise,
                          "accel_m_s_sqrt_s": self.prior.accel_noise}
         rng = np.random.default_rng(20261217)    # posterior draws: the same log, the same fit
-        rounds = max(0, self.cfg.adapt_rounds) if adapt or adapt_drift or adapt_noise else 0
+        rounds = max(0, self.cfg.adapt_rounds) if adapt or adapt_noise else 0
         why = None
         converged = True
-        self.drift_rounds: list[dict] = []
         drift_assumed = self._drift_model()
         self.lever_arm = None
         before = None
@@ -1313,7 +1379,7 @@ class Smoother:
                 why = self._contradicted(graph, est, kinds)
                 if self.cfg.adapt_reference_errors == "auto" and why is None:
                     adapt = False
-            if not (adapt or adapt_drift or adapt_noise):
+            if not (adapt or adapt_noise):
                 break
             after = (c_lin[:fx.CAL_DIM], np.sqrt(np.diag(cov_of(fx.C_KEY)))[:fx.CAL_DIM])
             if before is not None:
@@ -1340,12 +1406,14 @@ class Smoother:
                                               "fits": reference_fit.describe(fits),
                                               "model_change": moved, "moments_from": how})
                 self.cfg = new_cfg
-            if adapt_drift:
-                moved = max(moved, self._adapt_drift(lin, draws, rnd, how))
             if adapt_noise:
                 moved = max(moved, self._adapt_noise(graph, est, kinds, m, draws, rnd, how))
             if moved < reference_fit.ADAPT_TOLERANCE:
                 break
+        self.drift_search: list[dict] = []
+        if adapt_drift and self._fit_drift(est, lin):
+            est, cov_of, graph, kinds, m, lin, c_lin = self._relinearize(
+                est, lin, c_lin, sigma, history, rounds + 1)
         self.auto_held: list[dict] = []
         self.sigma_before_holding = None
         if self.cfg.auto_hold:
@@ -1362,8 +1430,9 @@ class Smoother:
                                 "used": {"gyro_rad_sqrt_s": self.prior.gyro_noise,
                                          "accel_m_s_sqrt_s": self.prior.accel_noise},
                                 "rounds": self.noise_rounds}
-        self.drift_model = {"adapted": adapt_drift, "assumed": drift_assumed,
-                            "used": self._drift_model(), "rounds": self.drift_rounds}
+        self.drift_model = {"adapted": any(x["used"] for x in self.drift_search),
+                            "assumed": drift_assumed, "used": self._drift_model(),
+                            "search": self.drift_search}
         self.reference_model = {"assumed": assumed,
                                 "used": reference_fit.model_of(self.cfg),
                                 "adapted": adapt, "why": why,

@@ -42,7 +42,7 @@ SMOOTHER_OPTIONS = {"keyframe_dt_s": float, "chunk_keyframes": int, "use_increme
                     "use_standstill": bool, "final_solver": str,
                     "estimate_time_offset": bool, "regularize_stamps": bool,
                     "estimate_groups": str, "auto_hold": bool, "adapt_reference_errors": str,
-                    "vehicle": str}
+                    "adapt_drift": bool, "vehicle": str}
 
 
 def smoother_config(options: dict):

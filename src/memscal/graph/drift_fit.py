@@ -1,0 +1,109 @@
+"""The MEMS drift model by maximum likelihood, for a triad whose prior gives none.
+
+A unit nobody describes gets a default Gauss-Markov drift (memscal.graph.prior: at most
+DRIFT_PER_BIAS of its bias sigma, tau 300 s). That guess sets how much of a slow error the
+smoother leaves to the drift instead of the constant bias and matrix, so a guess too large
+makes every sigma pessimistic and one too small makes them optimistic. Here the data choose:
+for the graph linearized at its solution (the drift factors are exactly linear, the rest is
+held at that point), the marginal likelihood of the data under drift model theta is
+
+    -2 log p(z | theta) = min_x ||A x - b||^2 + log det(A^T A) + sum_k log det Q_k + const,
+
+A, b the whitened system (A^T A = R^T R after QR elimination) and Q_k the drift's process
+covariance per interval, the only noise model theta changes. Per triad (sigma, tau) is
+searched on a log grid (pattern search, steps of 2x then sqrt(2)x). The default stays
+where the best model beats it by less than LIKELIHOOD_GAIN_MIN (a likelihood-ratio test): a
+drift the data cannot see (a gyro drift far below its white noise over the drive) leaves
+the surface flat. Otherwise tau is the maximum's, and sigma^2 the mean of its profile
+(sigma on the log2 grid of SIGMA_RANGE, weights the likelihood, a flat prior in log sigma):
+where the likelihood is sharp, as on a 1-h drive, that is the maximum; where it only says
+that the drift is small, not how small (a 10-min drive put its maximum at 1/16-1/32 of the
+default, and the sigmas then promised too much: NEES 83-115 on 24), the larger values the
+data do not exclude keep their weight.
+
+The EM update of the same model (moments of the smoothed drift plus its posterior) was
+tried first and made tau 10-20x short; the likelihood is what EM climbs, evaluated directly.
+Cost: one elimination of the whole graph per point, ~10-16 points per triad.
+
+Public names: LIKELIHOOD_GAIN_MIN, SIGMA_RANGE, neg2_log_likelihood, process_log_det,
+pattern_search, profile_sigma.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import gtsam
+import numpy as np
+
+#: Improvement of -2 log p over the default drift below which the default stays: the 99 %
+#: point of chi2 with 2 degrees of freedom (sigma and tau), a likelihood-ratio test.
+LIKELIHOOD_GAIN_MIN = 9.21
+#: Searched sigmas, as factors of the default's (log2 bounds).
+SIGMA_RANGE = (-6.0, 2.0)
+
+
+def neg2_log_likelihood(gfg: gtsam.GaussianFactorGraph) -> float:
+    """min ||A x - b||^2 + log det(A^T A) of a linearized graph (QR, COLAMD): -2 log p(z)
+    up to the factors' own log det Sigma and constants. Hard (zero-sigma) rows are left out
+    of the determinant: they do not depend on the drift model."""
+    bn = gfg.eliminateSequential(gtsam.Ordering.OrderingType.COLAMD, gtsam.EliminateQR)
+    chi2 = 2.0 * gfg.error(bn.optimize())
+    log_det = 0.0
+    for i in range(bn.size()):
+        c = bn.at(i)
+        r = np.abs(np.diag(c.R()))
+        model = c.get_model()
+        sig = model.sigmas() if model is not None else np.ones(r.size)
+        ok = sig > 0.0
+        log_det += float(np.sum(np.log(r[ok])) - np.sum(np.log(sig[ok])))
+    return chi2 + 2.0 * log_det
+
+
+def process_log_det(q_sigma: np.ndarray) -> float:
+    """sum_k log det Q_k of the drift's process noise (per-interval sigmas (K, n))."""
+    return float(2.0 * np.sum(np.log(np.maximum(q_sigma, 1e-300))))
+
+
+def pattern_search(evaluate: Callable[[float, float], float], start: tuple[float, float],
+                   bounds: tuple[tuple[float, float], tuple[float, float]],
+                   steps=(1.0, 0.5), tol: float = 0.5
+                   ) -> tuple[tuple[float, float], float, list[dict]]:
+    """Minimize evaluate(log2 sigma factor, log2 tau) from ``start`` by compass steps of
+    each size in ``steps`` (log2 units) within ``bounds``, a step taken where it lowers the
+    value by more than ``tol`` (a flat surface ends the search in 1 + 4 per step size);
+    returns (point, value, every evaluation as {"log2_sigma", "log2_tau", "value"})."""
+    seen: dict[tuple[float, float], float] = {}
+    trail: list[dict] = []
+
+    def f(p):
+        p = (round(p[0], 6), round(p[1], 6))
+        if p not in seen:
+            seen[p] = evaluate(*p)
+            trail.append({"log2_sigma": p[0], "log2_tau": p[1], "value": seen[p]})
+        return seen[p]
+
+    best = (float(start[0]), float(start[1]))
+    best_v = f(best)
+    for h in steps:
+        moved = True
+        while moved:
+            moved = False
+            for d in ((h, 0.0), (-h, 0.0), (0.0, h), (0.0, -h)):
+                p = (best[0] + d[0], best[1] + d[1])
+                if not (bounds[0][0] <= p[0] <= bounds[0][1]
+                        and bounds[1][0] <= p[1] <= bounds[1][1]):
+                    continue
+                v = f(p)
+                if v < best_v - tol:
+                    best, best_v, moved = p, v, True
+    return best, best_v, trail
+
+
+def profile_sigma(profile: list[tuple[float, float]]) -> float:
+    """log2 sigma factor of sqrt(E[sigma^2]) over profile points (log2 sigma factor,
+    -2 log p), weights exp(-(value - min) / 2), a flat prior in log sigma."""
+    ls = np.array([p[0] for p in profile])
+    v = np.array([p[1] for p in profile])
+    w = np.exp(-0.5 * (v - v.min()))
+    return float(0.5 * np.log2(np.sum(w * 4.0 ** ls) / np.sum(w)))

@@ -1,0 +1,97 @@
+"""The drift model by maximum likelihood (memscal.graph.drift_fit): the likelihood against a
+dense computation, the search, the choice, and the smoother's use of them."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+
+from memscal.graph import SmootherConfig, calibrate
+from memscal.graph import drift_fit as df
+from memscal.sim.independent import IndependentConfig, simulate_independent
+
+
+def test_the_likelihood_equals_the_dense_formula():
+    """chi2 at the optimum + log det(A^T A) of a small linear system, some factors with
+    non-unit sigmas, against numpy on the whitened dense matrix."""
+    rng = np.random.default_rng(3)
+    dims = {0: 3, 1: 2, 2: 4}
+    gfg = gtsam.GaussianFactorGraph()
+    rows = []
+    for keys in ((0,), (0, 1), (1, 2), (2,), (0, 2), (1,)):
+        m = int(rng.integers(2, 5))
+        blocks = {k: rng.normal(size=(m, dims[k])) for k in keys}
+        b = rng.normal(size=m)
+        sig = rng.uniform(0.1, 3.0, size=m)
+        model = gtsam.noiseModel.Diagonal.Sigmas(sig)
+        if len(keys) == 1:
+            f = gtsam.JacobianFactor(keys[0], blocks[keys[0]], b, model)
+        else:
+            f = gtsam.JacobianFactor(keys[0], blocks[keys[0]], keys[1], blocks[keys[1]], b,
+                                     model)
+        gfg.push_back(f)
+        a = np.zeros((m, sum(dims.values())))
+        off = {0: 0, 1: 3, 2: 5}
+        for k, blk in blocks.items():
+            a[:, off[k]:off[k] + dims[k]] = blk
+        rows.append((a / sig[:, None], b / sig))
+    a = np.vstack([r[0] for r in rows])
+    b = np.concatenate([r[1] for r in rows])
+    x = np.linalg.lstsq(a, b, rcond=None)[0]
+    dense = float(np.sum((a @ x - b) ** 2) + np.linalg.slogdet(a.T @ a)[1])
+    assert df.neg2_log_likelihood(gfg) == pytest.approx(dense, abs=1e-8)
+
+
+def test_the_search_finds_a_bowl_and_stops_on_a_flat_surface():
+    calls = []
+
+    def bowl(s, t):
+        calls.append((s, t))
+        return 10.0 * (s + 2.0) ** 2 + 4.0 * (t - 9.5) ** 2
+
+    point, value, trail = df.pattern_search(bowl, (0.0, 8.0), ((-6.0, 2.0), (3.0, 12.0)))
+    assert point == (-2.0, 9.5) and value == 0.0
+    assert len(trail) == len(set(calls))                 # every point evaluated once
+    _, _, flat = df.pattern_search(lambda s, t: 1e-3 * s, (0.0, 8.0), ((-6.0, 2.0),
+                                                                        (3.0, 12.0)))
+    assert len(flat) == 9                # the start and four neighbours per step size
+
+
+def test_the_profile_mean_is_the_maximum_where_sharp_and_keeps_larger_values_where_flat():
+    grid = np.arange(-6.0, 2.5)
+    sharp = [(g, 400.0 * (g + 2.0) ** 2) for g in grid]
+    assert df.profile_sigma(sharp) == pytest.approx(-2.0, abs=1e-6)
+    # flat below -2 (the data bound the drift from above only): larger than -2 keeps weight
+    flat = [(g, 0.0 if g <= -2.0 else 3.0 * (g + 2.0)) for g in grid]
+    got = df.profile_sigma(flat)
+    assert got > df.profile_sigma([p for p in flat if p[0] <= -2.0]) + 0.2
+    w = np.array([np.exp(-0.5 * v) for _, v in flat])
+    assert got == pytest.approx(0.5 * np.log2(np.sum(w * 4.0 ** grid) / np.sum(w)))
+
+
+@pytest.mark.slow   # ~1 min on 2 busy cores
+def test_drift_model_from_the_log_when_the_prior_has_none():
+    """A factory document without a drift model (the unit's in-run drift is 0.02 deg/h and
+    0.02 mg, tau 600 s; the default guess 0.04 deg/h and 0.05 mg, tau 300 s): the
+    accelerometer drift the data see is moved toward the truth's low-frequency power
+    (sigma^2 tau below the default's), the gyro drift they cannot see keeps the default;
+    a document with a drift model is not searched."""
+    sim = simulate_independent(IndependentConfig(seed=2, driving_s=900.0, stationary_s=120.0,
+                                                 factory_noise=False))
+    res = calibrate(sim.log, SmootherConfig(adapt_drift=True))
+    dm = res.report["drift_model"]
+    acc, gyr = dm["search"]
+    assert acc["triad"] == "accel" and acc["used"]
+    assert acc["likelihood_gain"] >= df.LIKELIHOOD_GAIN_MIN
+    a0, a1 = dm["assumed"], dm["used"]
+    power0 = a0["accel_sigma_m_s2"][0] ** 2 * a0["accel_tau_s"][0]
+    power1 = a1["accel_sigma_m_s2"][0] ** 2 * a1["accel_tau_s"][0]
+    assert power1 < 0.75 * power0
+    assert a1["accel_sigma_m_s2"][0] == pytest.approx(acc["sigma_factor"]
+                                                      * a0["accel_sigma_m_s2"][0])
+    assert not gyr["used"] and dm["used"]["gyro_sigma_rad_s"] == dm["assumed"]["gyro_sigma_rad_s"]
+    kept = calibrate(simulate_independent(IndependentConfig(
+        seed=2, driving_s=300.0, stationary_s=60.0)).log, SmootherConfig(adapt_drift=True))
+    assert kept.report["drift_model"]["adapted"] is False
+    assert kept.report["drift_model"]["search"] == []
