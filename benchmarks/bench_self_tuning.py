@@ -4,7 +4,7 @@ log's static span, memscal.noise.auto; reference error model from the residuals,
 memscal.graph.reference_fit).
 
     python benchmarks/bench_self_tuning.py [--seeds 1 2 3 4 5] [--driving 3600]
-        [--rows white gm_0.2x ...] [--jobs 2] [--out runs.jsonl]
+        [--rows white gm_0.2x ...] [--jobs 2] [--out runs.jsonl] [--fit-drift]
 
 Each drive: the independent simulator (memscal.sim.independent), gkv10-bench unit with
 gyro white noise 0.05 deg/sqrt(h), no noise model in the log, no reference IMU (the
@@ -73,12 +73,12 @@ def _config(row: str, seed: int, driving_s: float) -> IndependentConfig:
 
 
 def run_case(args: tuple) -> dict:
-    row, seed, driving_s = args
+    row, seed, driving_s, fit_drift = args
     cfg = _config(row, seed, driving_s)
     sim = simulate_independent(cfg)
     t0 = time.perf_counter()
     try:
-        res = calibrate(sim.log, SmootherConfig())
+        res = calibrate(sim.log, SmootherConfig(adapt_drift=fit_drift))
     except Exception as exc:             # a failure is a result here
         return {"row": row, "seed": seed, "error": str(exc).splitlines()[0],
                 "within_3_sigma": 0, "nees": float("inf"), "gyro_bias_error_rad_s": [1.0] * 3,
@@ -100,6 +100,9 @@ def run_case(args: tuple) -> dict:
                                               "result_sigma_change")}
                        for r in rm.get("rounds", [])],
             "noise": res.report["noise_model"]["source"],
+            "drift_search": [{k: x[k] for k in ("triad", "used", "likelihood_gain",
+                                                "sigma_factor", "tau_s", "seconds")}
+                             for x in res.report["drift_model"]["search"]],
             "run_time_s": time.perf_counter() - t0}
 
 
@@ -142,13 +145,15 @@ def main(argv=None) -> int:
     ap.add_argument("--rows", nargs="+", default=list(ROWS))
     ap.add_argument("--driving", type=float, default=3600.0, help="driving time, s")
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--fit-drift", action="store_true",
+                    help="choose the drift model by maximum likelihood (adapt_drift)")
     ap.add_argument("--out", help="append a JSON line per drive to this file")
     ap.add_argument("--combine", nargs="+", help="summarize earlier --out files instead")
     a = ap.parse_args(argv)
     if a.combine:
         lines = [json.loads(x) for p in a.combine for x in open(p) if x.strip()]
         return 1 if summarize(lines) else 0
-    cases = [(r, s, a.driving) for r in a.rows for s in a.seeds]
+    cases = [(r, s, a.driving, a.fit_drift) for r in a.rows for s in a.seeds]
     t0 = time.perf_counter()
     lines = []
     with ProcessPoolExecutor(a.jobs) as ex:

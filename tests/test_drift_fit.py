@@ -58,6 +58,14 @@ def test_the_search_finds_a_bowl_and_stops_on_a_flat_surface():
     assert len(flat) == 9                # the start and four neighbours per step size
 
 
+def test_a_maximum_on_the_edge_of_the_box_is_not_interior():
+    box = ((-6.0, 2.0), (3.3, 11.8))
+    assert df.interior((-1.0, 8.2), box, 0.5)
+    assert not df.interior((-5.5, 8.2), box, 0.5)       # the sigma floor
+    assert not df.interior((-1.0, 3.7), box, 0.5)       # the shortest tau
+    assert not df.interior((1.5, 8.2), box, 0.5)
+
+
 def test_the_profile_mean_is_the_maximum_where_sharp_and_keeps_larger_values_where_flat():
     grid = np.arange(-6.0, 2.5)
     sharp = [(g, 400.0 * (g + 2.0) ** 2) for g in grid]

@@ -14,7 +14,11 @@ covariance per interval, the only noise model theta changes. Per triad (sigma, t
 searched on a log grid (pattern search, steps of 2x then sqrt(2)x). The default stays
 where the best model beats it by less than LIKELIHOOD_GAIN_MIN (a likelihood-ratio test): a
 drift the data cannot see (a gyro drift far below its white noise over the drive) leaves
-the surface flat. Otherwise tau is the maximum's, and sigma^2 the mean of its profile
+the surface flat; so does a maximum within the finest step of a bound of the searched box
+(``interior``): the likelihood then has no maximum among the models searched, and on the
+independent simulator such maxima were artefacts (a 13-s "drift" absorbing the reference's
+velocity errors, NEES 47; 2x the default on a consumer unit, NEES 10-15). Otherwise tau is
+the maximum's, and sigma^2 the mean of its profile
 (sigma on the log2 grid of SIGMA_RANGE, weights the likelihood, a flat prior in log sigma):
 where the likelihood is sharp, as on a 1-h drive, that is the maximum; where it only says
 that the drift is small, not how small (a 10-min drive put its maximum at 1/16-1/32 of the
@@ -26,7 +30,7 @@ tried first and made tau 10-20x short; the likelihood is what EM climbs, evaluat
 Cost: one elimination of the whole graph per point, ~10-16 points per triad.
 
 Public names: LIKELIHOOD_GAIN_MIN, SIGMA_RANGE, neg2_log_likelihood, process_log_det,
-pattern_search, profile_sigma.
+pattern_search, interior, profile_sigma.
 """
 
 from __future__ import annotations
@@ -98,6 +102,12 @@ def pattern_search(evaluate: Callable[[float, float], float], start: tuple[float
                 if v < best_v - tol:
                     best, best_v, moved = p, v, True
     return best, best_v, trail
+
+
+def interior(point: tuple[float, float],
+             bounds: tuple[tuple[float, float], tuple[float, float]], step: float) -> bool:
+    """Whether ``point`` lies more than ``step`` inside every bound of the box."""
+    return all(lo + step < p < hi - step for p, (lo, hi) in zip(point, bounds, strict=True))
 
 
 def profile_sigma(profile: list[tuple[float, float]]) -> float:

@@ -1131,10 +1131,12 @@ class Smoother:
 
             tau_bounds = (np.log2(10.0 * self.cfg.keyframe_dt_s), np.log2(max(span_s, tau0)))
             start = (0.0, round(float(np.log2(tau0)), 6))
-            (_, lt), best, _ = drift_fit.pattern_search(
-                cached, start, (drift_fit.SIGMA_RANGE, tau_bounds))
+            box = (drift_fit.SIGMA_RANGE, tau_bounds)
+            found, best, _ = drift_fit.pattern_search(cached, start, box, steps=(1.0, 0.5))
+            lt = found[1]
             gain = cache[start] - best
-            use = gain >= drift_fit.LIKELIHOOD_GAIN_MIN
+            use = (gain >= drift_fit.LIKELIHOOD_GAIN_MIN
+                   and drift_fit.interior(found, box, 0.5))
             ls = 0.0
             if use:
                 lo_s, hi_s = drift_fit.SIGMA_RANGE
@@ -1151,6 +1153,8 @@ class Smoother:
             changed |= use
             self.drift_search.append({
                 "triad": name, "used": bool(use), "likelihood_gain": float(gain),
+                "maximum": {"sigma_factor": float(2.0 ** found[0]),
+                            "tau_s": float(2.0 ** found[1])},
                 "sigma_factor": float(2.0 ** ls), "tau_s": float(2.0 ** lt),
                 "evaluations": [{"sigma_factor": 2.0 ** k[0], "tau_s": 2.0 ** k[1],
                                  "neg2_log_likelihood_change": v - cache[start]}
