@@ -133,8 +133,8 @@ class SmootherConfig:
     adapt_rounds: int = 4
     # the MEMS drift's Gauss-Markov sigma and tau chosen by maximum likelihood where the
     # prior's drift model came from the defaults (memscal.graph.drift_fit). Off by default:
-    # on 10-min drives it made 2 of 10 results over-confident (NEES 46-52), and it costs
-    # ~70 s per hour of log; see docs/smoother.md
+    # on the consumer unit of bench_self_tuning it made the sigmas pessimistic (NEES 15 of
+    # 24), and it costs ~70 s per hour of log; see docs/smoother.md
     adapt_drift: bool = False
     # the MEMS white noise densities (gyro, accelerometer) fitted the same way where neither
     # the factory document nor a standstill of the log gave them (memscal.noise.auto found
