@@ -103,3 +103,25 @@ def test_drift_model_from_the_log_when_the_prior_has_none():
         seed=2, driving_s=300.0, stationary_s=60.0)).log, SmootherConfig(adapt_drift=True))
     assert kept.report["drift_model"]["adapted"] is False
     assert kept.report["drift_model"]["search"] == []
+
+
+def test_the_option_reaches_the_smoother_from_the_cli_and_a_job():
+    """--fit-drift becomes the job option adapt_drift, a bool the service checks, and the
+    SmootherConfig field both paths build."""
+    import argparse
+
+    from memscal.cli.tuning_options import add_tuning_options, tuning_options
+    from memscal.graph.config import tuning_fields
+    from memscal.service.api import RequestError
+    from memscal.service.queries import check_options
+    from memscal.service.worker import smoother_config
+
+    p = argparse.ArgumentParser()
+    add_tuning_options(p)
+    opts = tuning_options(p.parse_args(["--fit-drift"]))
+    assert opts == {"adapt_drift": True}
+    assert tuning_fields(opts) == {"adapt_drift": True}
+    assert smoother_config(check_options(opts)).adapt_drift is True
+    assert smoother_config(check_options({})).adapt_drift is False
+    with pytest.raises(RequestError, match="adapt_drift"):
+        check_options({"adapt_drift": "yes"})
