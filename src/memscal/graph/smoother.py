@@ -1084,7 +1084,7 @@ class Smoother:
         """The drift model of each triad whose prior drift came from the defaults, by
         maximum likelihood (memscal.graph.drift_fit) on the graph linearized at ``est``;
         True where one changed. Each search is recorded in self.drift_search."""
-        pr, dt = self.prior, np.diff(self.kf.time_s)
+        pr = self.prior
         span_s = float(self.kf.time_s[-1] - self.kf.time_s[0])
         changed = False
         n_int = self.kf.size - 1
@@ -1116,7 +1116,7 @@ class Smoother:
                 gfg.push_back(linear_fixed)
                 for f in self._drift_factors(0, n_int, ld, ld, m, None, d_all):
                     gfg.push_back(f.linearize(est))
-                q = drift_process(pr, dt, 0)[2]
+                q = drift_process(pr, m["dt"], 0)[2]
                 return (drift_fit.neg2_log_likelihood(gfg)
                         + drift_fit.process_log_det(q[:, sl]))
 
@@ -1133,23 +1133,18 @@ class Smoother:
             start = (0.0, round(float(np.log2(tau0)), 6))
             box = (drift_fit.SIGMA_RANGE, tau_bounds)
             found, best, _ = drift_fit.pattern_search(cached, start, box, steps=(1.0, 0.5))
-            lt = found[1]
             gain = cache[start] - best
             use = (gain >= drift_fit.LIKELIHOOD_GAIN_MIN
                    and drift_fit.interior(found, box, 0.5))
-            ls = 0.0
+            ls, lt = 0.0, start[1]
             if use:
                 lo_s, hi_s = drift_fit.SIGMA_RANGE
-                grid = np.arange(lo_s, hi_s + 0.5)
-                ls = drift_fit.profile_sigma([(g, cached(g, lt)) for g in grid])
-            else:
-                lt = float(np.log2(tau0))
-            pr.gm_sigma = sigma0.copy()
-            if use:
-                pr.gm_sigma[sl] *= 2.0 ** ls
-                setattr(pr, a_attr, np.full(3, 2.0 ** -lt))
-            else:
-                setattr(pr, a_attr, a0)
+                lt = found[1]
+                ls = drift_fit.profile_sigma([(g, cached(g, lt))
+                                              for g in np.arange(lo_s, hi_s + 0.5)])
+            pr.gm_sigma = sigma0.copy()       # evaluate() leaves its last model behind
+            pr.gm_sigma[sl] *= 2.0 ** ls
+            setattr(pr, a_attr, np.full(3, 2.0 ** -lt) if use else a0)
             changed |= use
             self.drift_search.append({
                 "triad": name, "used": bool(use), "likelihood_gain": float(gain),

@@ -166,12 +166,12 @@ class PgJobStore(StoreReads):
     _P = "%s"
     _GREATEST = "GREATEST"
     _SKIP_LOCKED = " FOR UPDATE SKIP LOCKED"
+    _NO_LIMIT = None
+    _ERRORS = (psycopg.Error,)
 
     def _now(self, now: float | None = None) -> tuple[str, tuple]:
         """The database's present (every instance judges leases by one clock), or ``now``."""
         return (_NOW, ()) if now is None else ("%s::float8", (float(now),))
-    _NO_LIMIT = None
-    _ERRORS = (psycopg.Error,)
 
     def __init__(self, dsn: str):
         self.dsn = dsn
