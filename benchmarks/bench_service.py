@@ -2,7 +2,7 @@
 concurrent clients, and responsiveness while jobs are solving.
 
     python benchmarks/bench_service.py [--log LOG.mcap] [--minutes 59] [--clients 50]
-                                       [--requests 40] [--workers 2]
+                                       [--requests 40] [--workers 2] [--worker-cpus 1]
 
 A ``memscal serve`` process (peer on 127.0.0.1, fresh data folder) and clients in other
 processes, over Zenoh TCP loopback:
@@ -210,6 +210,8 @@ def main(argv: list[str] | None = None) -> int:
                          "separate onboard computers)")
     ap.add_argument("--worker-priority", choices=("idle", "nice"), default="idle",
                     help="the service's worker_priority (docs/api.md)")
+    ap.add_argument("--worker-cpus", type=lambda v: [int(c) for c in v.split(",")],
+                    help="the service's worker_cpus, e.g. 1 (docs/api.md; default every CPU)")
     ap.add_argument("--queue-per-worker", type=int, default=6,
                     help="jobs queued per worker for the loaded runs (enough that the "
                          "workers are still solving when they end)")
@@ -239,7 +241,8 @@ def main(argv: list[str] | None = None) -> int:
     results = {}
     for chunk in (1 << 20, 8 << 20):
         svc = ServiceProcess(tmp / f"data-{chunk}", instance="bench", workers=args.workers,
-                             config={"worker_priority": args.worker_priority})
+                             config={"worker_priority": args.worker_priority,
+                                     "worker_cpus": args.worker_cpus})
         with svc, Client([svc.endpoint], timeout_s=120) as c:
             r = _upload(c, log, chunk, svc.instance)
             print(json.dumps({"upload": r}), flush=True)

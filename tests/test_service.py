@@ -7,6 +7,7 @@ Short simulated drives (60 s stationary + 120 s driving, 4 MB) keep each job nea
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -33,7 +34,9 @@ from service_helpers import (
 )
 
 CHUNK = 256 * 1024           # service limit in these tests: oversize chunks are rejected
-SERVICE_CONFIG = {"max_chunk_bytes": CHUNK, "max_queue": 50, "progress_interval_s": 0.1}
+#: the workers on this host's last CPU (worker_cpus), checked where the workers are
+SERVICE_CONFIG = {"max_chunk_bytes": CHUNK, "max_queue": 50, "progress_interval_s": 0.1,
+                  "worker_cpus": sorted(os.sched_getaffinity(0))[-1:]}
 
 
 @pytest.fixture(scope="module")
@@ -453,10 +456,9 @@ def test_a_client_follows_instances_coming_and_going(tmp_path):
 
 def test_workers_run_under_the_configured_cpu_priority(tmp_path):
     """worker_priority "idle": SCHED_IDLE (queries preempt solves at once); "nice": nice
-    10 above the service's own; the worker takes it itself (the service starts it without
-    a preexec_fn, by vfork); anything else is refused at start."""
-    import os
-
+    10 above the service's own; worker_cpus: those CPUs only; the worker takes them itself
+    (the service starts it without a preexec_fn, by vfork); anything else is refused at
+    start."""
     from memscal.service.worker import WORKER_NICE
 
     for priority in ("idle", "nice"):
@@ -475,6 +477,16 @@ def test_workers_run_under_the_configured_cpu_priority(tmp_path):
         finally:
             proc.stdin.close()
             assert proc.wait(timeout=30) == 0          # stdin closed: it ends cleanly
+    # worker_cpus: the worker runs on those CPUs only
+    cpu = min(os.sched_getaffinity(0))
+    proc = subprocess.Popen([sys.executable, "-m", "memscal.service.worker", "--serve",
+                             "--cpus", str(cpu), "--parent", str(os.getpid())],
+                            stdin=subprocess.PIPE)
+    try:
+        wait_for(lambda: os.sched_getaffinity(proc.pid) == {cpu}, 10, "the worker's CPUs")
+    finally:
+        proc.stdin.close()
+        assert proc.wait(timeout=30) == 0
     # a worker whose service is already gone when it starts ends at once
     orphan = subprocess.run([sys.executable, "-m", "memscal.service.worker", "--serve",
                              "--parent", "1"], stdin=subprocess.PIPE, timeout=30)
@@ -483,13 +495,16 @@ def test_workers_run_under_the_configured_cpu_priority(tmp_path):
     bad.write_text('{"worker_priority": "fast"}')
     r = cli("serve", "--data", str(tmp_path / "d"), "--config", str(bad))
     assert r.returncode == 2 and "worker_priority must be one of idle, nice" in r.stderr
+    for cpus in ("[]", "[1.5]", "[true]", "[4096]", '"0"'):
+        bad.write_text(f'{{"worker_cpus": {cpus}}}')
+        r = cli("serve", "--data", str(tmp_path / "d"), "--config", str(bad))
+        assert r.returncode == 2 and "worker_cpus must be a non-empty list" in r.stderr, cpus
 
 
 def test_the_service_counts_its_read_answer_times(client, service, drive, log_path):
     """The metrics histogram memscal_read_answer_seconds counts every read answered
-    (cumulative buckets up to +Inf = _count); the service's workers run SCHED_IDLE."""
-    import os
-
+    (cumulative buckets up to +Inf = _count); the service's workers run SCHED_IDLE on
+    the CPUs of worker_cpus."""
     def counts():
         text = client.metrics(service.instance)
         return {line.split('le="')[1].split('"')[0]: int(line.rsplit(" ", 1)[1])
@@ -509,6 +524,7 @@ def test_the_service_counts_its_read_answer_times(client, service, drive, log_pa
         f'{after["+Inf"]}' in text
     pids = [p for p in service.worker_pids() if pid_alive(p)]
     assert pids and all(os.sched_getscheduler(p) == os.SCHED_IDLE for p in pids)
+    assert all(os.sched_getaffinity(p) == set(SERVICE_CONFIG["worker_cpus"]) for p in pids)
 
 
 def test_second_service_on_the_same_data_is_refused(service):

@@ -39,6 +39,10 @@ class ServiceConfig:
     # a solve then gets only the CPU nothing else wants), or "nice" (nice 10: solves keep
     # about a tenth of a busy core, queries may wait a scheduler tick behind them)
     worker_priority: str = "idle"
+    # CPUs the workers may run on (Linux CPU numbers); None: every CPU. CPUs left out stay
+    # for the service's query answers and local clients: their latency then no longer
+    # depends on the solves, which share the CPUs listed
+    worker_cpus: list[int] | None = None
     max_queue: int = 100                   # queued + running jobs accepted
     max_chunk_bytes: int = 8 * MIB         # one upload chunk (< Zenoh max_message_size)
     max_upload_bytes: int = 4096 * MIB     # one log
@@ -96,6 +100,16 @@ class ServiceConfig:
         if self.worker_priority not in WORKER_PRIORITIES:
             raise MemscalError(f"service configuration: worker_priority must be one of "
                                f"{', '.join(WORKER_PRIORITIES)}, got {self.worker_priority!r}")
+        if self.worker_cpus is not None:
+            import os
+
+            have = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
+            v = self.worker_cpus
+            if (not isinstance(v, list) or not v or not all(
+                    isinstance(c, int) and not isinstance(c, bool) for c in v)
+                    or (have is not None and not set(v) <= set(have))):
+                raise MemscalError(f"service configuration: worker_cpus must be a non-empty "
+                                   f"list of this host's CPU numbers {have}, got {v!r}")
         for name in ("store", "blobs", "metrics_listen"):
             v = getattr(self, name)
             if v is not None and (not isinstance(v, str) or not v):

@@ -111,14 +111,15 @@ class _Worker:
     """A long-lived worker process (``python -m memscal.service.worker --serve``): job specs
     on its stdin, one at a time; its stderr (tracebacks) goes to ``log_path``."""
 
-    def __init__(self, log_path: Path, priority: str):
+    def __init__(self, log_path: Path, priority: str, cpus: list[int] | None = None):
         self.log_path = log_path
+        where = ["--cpus", ",".join(map(str, cpus))] if cpus else []
         # no preexec_fn: the worker takes its priority and death signal itself, so that
         # this starts it by vfork (a fork of the service holds the GIL ~20 ms)
         with open(log_path, "ab") as err:
             self.proc = subprocess.Popen(
                 [sys.executable, "-m", "memscal.service.worker", "--serve", "--priority",
-                 priority, "--parent", str(os.getpid())],
+                 priority, *where, "--parent", str(os.getpid())],
                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err)
         self.run: _Running | None = None
         self.retiring = False            # announced it exits after its job: no next job
@@ -446,7 +447,7 @@ class Service:
     def _spawn(self) -> _Worker:
         logs = self.data / "logs"
         logs.mkdir(exist_ok=True)
-        w = _Worker(logs / "workers.log", self.cfg.worker_priority)
+        w = _Worker(logs / "workers.log", self.cfg.worker_priority, self.cfg.worker_cpus)
         w.monitor = threading.Thread(target=self._monitor, args=(w,), daemon=True,
                                      name=f"worker-{w.proc.pid}")
         w.monitor.start()

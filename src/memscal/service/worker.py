@@ -7,17 +7,18 @@ worker talks to the service over its stdout, one JSON object per line:
 ``{"progress": {"phase", "fraction", "partial"}}`` while it runs (``partial``: the current
 smoother estimate, SI, with 1-sigma), then ``{"done": {"coefficients": path, "compare":
 path | null}}`` or ``{"error": message}`` per job, with ``"recycle": true`` if the worker
-exits after it (memory held above RECYCLE_RSS_BYTES). Result files are written atomically into the
-spec's ``out_dir``. ``--serve --priority idle|nice --parent PID``: the worker first takes
-its CPU priority (ServiceConfig.worker_priority) and dies with the service (PR_SET_PDEATHSIG,
-and a broken stdout pipe); set here rather than in a preexec_fn of the service, which would
-make the service fork() its whole address space with the GIL held (~20 ms with every
+exits after it (memory held above RECYCLE_RSS_BYTES). Result files are written atomically
+into the spec's ``out_dir``. ``--serve --priority idle|nice [--cpus 0,1] --parent PID``: the
+worker first takes its CPU priority and CPUs (ServiceConfig.worker_priority, worker_cpus)
+and dies with the service (PR_SET_PDEATHSIG, and a broken stdout pipe); set here rather than
+in a preexec_fn of the service, which would make the service fork() its whole address space
+with the GIL held (~20 ms with every
 query waiting) instead of vfork().
 
 Spec (JSON): job_id, kind ("calibrate" | "compare"), unit, log_path, options (see
 docs/api.md, submit), estimates_path (compare with a user's estimates) or null, out_dir.
 
-Public names: run_job, smoother_config, take_priority, die_with, main.
+Public names: run_job, smoother_config, take_priority, take_cpus, die_with, main.
 """
 
 from __future__ import annotations
@@ -168,6 +169,11 @@ def take_priority(priority: str) -> None:
     os.nice(WORKER_NICE)
 
 
+def take_cpus(cpus: str) -> None:
+    """Run on these CPUs only ("0,1": Linux CPU numbers; ServiceConfig.worker_cpus)."""
+    os.sched_setaffinity(0, {int(c) for c in cpus.split(",")})
+
+
 def die_with(parent_pid: int) -> None:
     """SIGKILL for this process when the thread that started it ends (Linux); at once
     where that parent is already gone."""
@@ -183,10 +189,10 @@ def die_with(parent_pid: int) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``worker SPEC_JSON`` runs one job; ``worker --serve [--priority P] [--parent PID]``
-    runs the specs that arrive on stdin, one JSON line each, until stdin closes or the
-    process holds more than RECYCLE_RSS_BYTES after a job (the service then starts a fresh
-    worker)."""
+    """``worker SPEC_JSON`` runs one job; ``worker --serve [--priority P] [--cpus C]
+    [--parent PID]`` runs the specs that arrive on stdin, one JSON line each, until stdin
+    closes or the process holds more than RECYCLE_RSS_BYTES after a job (the service then
+    starts a fresh worker)."""
     argv = sys.argv[1:] if argv is None else argv
     try:
         if argv and argv[0] == "--serve":
@@ -195,6 +201,8 @@ def main(argv: list[str] | None = None) -> int:
                 die_with(int(opts["--parent"]))
             if "--priority" in opts:
                 take_priority(opts["--priority"])
+            if "--cpus" in opts:
+                take_cpus(opts["--cpus"])
             for line in sys.stdin:
                 if line.strip():
                     spec = json.loads(line)
