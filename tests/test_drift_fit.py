@@ -48,14 +48,45 @@ def test_the_search_finds_a_bowl_and_stops_on_a_flat_surface():
 
     def bowl(s, t):
         calls.append((s, t))
-        return 10.0 * (s + 2.0) ** 2 + 4.0 * (t - 9.5) ** 2
+        return 10.0 * (s - 0.5 * t + 6.0) ** 2 + 0.5 * (t - 9.0) ** 2
 
     point, value, trail = df.pattern_search(bowl, (0.0, 8.0), ((-6.0, 2.0), (3.0, 12.0)))
-    assert point == (-2.0, 9.5) and value == 0.0
+    assert point == (-1.5, 9.0) and value == 0.0
     assert len(trail) == len(set(calls))                 # every point evaluated once
     _, _, flat = df.pattern_search(lambda s, t: 1e-3 * s, (0.0, 8.0), ((-6.0, 2.0),
                                                                         (3.0, 12.0)))
     assert len(flat) == 9                # the start and four neighbours per step size
+
+
+def test_the_search_follows_a_valley_of_constant_rate_that_axis_steps_leave():
+    """-2 log p of a drift is a long valley along sigma^2 / tau fixed (sigma ~ sqrt(tau)):
+    the search walks along it to the maximum, where sigma and tau steps alone stop at
+    short of it (each climbs the valley's steep side)."""
+    def valley(s, t):
+        return 40.0 * (s - 0.5 * t + 6.0) ** 2 + 0.3 * (t - 11.0) ** 2
+
+    box = ((-6.0, 2.0), (3.0, 12.0))
+    point, value, _ = df.pattern_search(valley, (0.0, 8.0), box)
+    assert point == (-0.5, 11.0) and value == 0.0
+    axes = ((1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0))
+    stuck, _, _ = df.pattern_search(valley, (0.0, 8.0), box, moves=axes)
+    assert stuck[1] < 11.0 and valley(*stuck) >= 0.3      # stopped short of the maximum
+
+
+def test_tau_is_bounded_below_only_where_faster_drifts_are_excluded():
+    """Down the valley from the maximum, -2 log p must rise by TAU_BOUND_RISE before the
+    box ends: a valley level toward short tau (a drive too short for its drift) is not."""
+    box = ((-6.0, 2.0), (3.0, 12.0))
+
+    def bounded(s, t):
+        return 40.0 * (s - 0.5 * t + 6.0) ** 2 + (2.0 * (9.0 - t) ** 2 if t < 9.0 else 0.0)
+
+    def level(s, t):
+        return 40.0 * (s - 0.5 * t + 6.0) ** 2 + (0.5 if t < 9.0 else 0.0)
+
+    for top in (9.0, 11.0):
+        assert df.tau_bounded_below(bounded, (0.5 * top - 6.0, top), 0.0, box)
+        assert not df.tau_bounded_below(level, (0.5 * top - 6.0, top), 0.0, box)
 
 
 def test_a_maximum_on_the_edge_of_the_box_is_not_interior():
@@ -106,8 +137,8 @@ def test_drift_model_from_the_log_when_the_prior_has_none():
 
 
 def test_the_option_reaches_the_smoother_from_the_cli_and_a_job():
-    """--fit-drift becomes the job option adapt_drift, a bool the service checks, and the
-    SmootherConfig field both paths build."""
+    """--fit-drift / --no-fit-drift become the job option adapt_drift, a bool the service
+    checks, and the SmootherConfig field both paths build (on unless said)."""
     import argparse
 
     from memscal.cli.tuning_options import add_tuning_options, tuning_options
@@ -118,10 +149,12 @@ def test_the_option_reaches_the_smoother_from_the_cli_and_a_job():
 
     p = argparse.ArgumentParser()
     add_tuning_options(p)
-    opts = tuning_options(p.parse_args(["--fit-drift"]))
-    assert opts == {"adapt_drift": True}
-    assert tuning_fields(opts) == {"adapt_drift": True}
-    assert smoother_config(check_options(opts)).adapt_drift is True
-    assert smoother_config(check_options({})).adapt_drift is False
+    opts = tuning_options(p.parse_args(["--no-fit-drift"]))
+    assert opts == {"adapt_drift": False}
+    assert tuning_fields(opts) == {"adapt_drift": False}
+    assert smoother_config(check_options(opts)).adapt_drift is False
+    assert tuning_options(p.parse_args(["--fit-drift"])) == {"adapt_drift": True}
+    assert tuning_options(p.parse_args([])) == {}
+    assert smoother_config(check_options({})).adapt_drift is True
     with pytest.raises(RequestError, match="adapt_drift"):
         check_options({"adapt_drift": "yes"})

@@ -1108,7 +1108,10 @@ class Smoother:
             sigma0, a0 = pr.gm_sigma.copy(), getattr(pr, a_attr).copy()
             tau0 = float(1.0 / np.max(a0))
 
-            def evaluate(log2_s, log2_tau, sl=sl, a_attr=a_attr, sigma0=sigma0):
+            ordering: list = []          # the graph's structure is the same at every point
+
+            def evaluate(log2_s, log2_tau, sl=sl, a_attr=a_attr, sigma0=sigma0,
+                         ordering=ordering):
                 pr.gm_sigma = sigma0.copy()
                 pr.gm_sigma[sl] *= 2.0 ** log2_s
                 setattr(pr, a_attr, np.full(3, 2.0 ** -log2_tau))
@@ -1116,8 +1119,10 @@ class Smoother:
                 gfg.push_back(linear_fixed)
                 for f in self._drift_factors(0, n_int, ld, ld, m, None, d_all):
                     gfg.push_back(f.linearize(est))
+                if not ordering:
+                    ordering.append(gtsam.Ordering.ColamdGaussianFactorGraph(gfg))
                 q = drift_process(pr, m["dt"], 0)[2]
-                return (drift_fit.neg2_log_likelihood(gfg)
+                return (drift_fit.neg2_log_likelihood(gfg, ordering[0])
                         + drift_fit.process_log_det(q[:, sl]))
 
             t0 = time.perf_counter()
@@ -1135,7 +1140,8 @@ class Smoother:
             found, best, _ = drift_fit.pattern_search(cached, start, box, steps=(1.0, 0.5))
             gain = cache[start] - best
             use = (gain >= drift_fit.LIKELIHOOD_GAIN_MIN
-                   and drift_fit.interior(found, box, 0.5))
+                   and drift_fit.interior(found, box, 0.5)
+                   and drift_fit.tau_bounded_below(cached, found, best, box))
             ls, lt = 0.0, start[1]
             if use:
                 lo_s, hi_s = drift_fit.SIGMA_RANGE
@@ -1322,6 +1328,51 @@ class Smoother:
                 break
         return est, cov_of, graph, kinds, m, lin, c_lin
 
+    def _adapt_models(self, state: tuple, adapt: bool, adapt_noise: bool, rounds: int,
+                      sigma: np.ndarray, history: list[dict], rng, first_round: int = 0
+                      ) -> tuple[tuple, bool]:
+        """Up to ``rounds`` rounds of fitting the reference error model (``adapt``) and the
+        MEMS white noise (``adapt_noise``) to the posterior of ``state`` (a solve under the
+        current models), each followed by a re-solve, until the models or the result they
+        give settle; returns (state, whether they settled within the rounds). Rounds are
+        numbered from ``first_round`` + 1 in the history."""
+        if not (adapt or adapt_noise):
+            return state, True
+        before = None
+        for rnd in range(rounds + 1):
+            est, cov_of, graph, kinds, m, lin, c_lin = state
+            after = (c_lin[:fx.CAL_DIM], np.sqrt(np.diag(cov_of(fx.C_KEY)))[:fx.CAL_DIM])
+            if before is not None:
+                shift, change = _result_change(before, after)
+                if self.reference_rounds:
+                    self.reference_rounds[-1].update(result_shift_sigma=shift,
+                                                     result_sigma_change=change)
+                if shift < SETTLED_SHIFT_SIGMA and change < SETTLED_SIGMA_CHANGE:
+                    break    # the model still moves, but no longer what it determines
+            if rnd == rounds:
+                return state, rounds == 0          # rounds used up, the model still moving
+            before = after
+            draws, how = reference_fit.draw_posterior(graph, est, cov_of, rng)
+            moved = 0.0
+            if adapt:
+                used = {"att": self.cfg.attitude_used("rimu_w" in m),
+                        "pos": self.cfg.use_position, "vel": self.cfg.use_velocity}
+                fits = reference_fit.fit_all(est, m, used, self.cfg, draws)
+                new_cfg = reference_fit.to_config(self.cfg, fits)
+                moved = reference_fit.changed(reference_fit.model_of(self.cfg),
+                                              reference_fit.model_of(new_cfg))
+                self.reference_rounds.append({"round": len(self.reference_rounds) + 1,
+                                              "fits": reference_fit.describe(fits),
+                                              "model_change": moved, "moments_from": how})
+                self.cfg = new_cfg
+            if adapt_noise:
+                moved = max(moved, self._adapt_noise(graph, est, kinds, m, draws,
+                                                     first_round + rnd, how))
+            if moved < reference_fit.ADAPT_TOLERANCE:
+                break
+            state = self._relinearize(est, lin, c_lin, sigma, history, first_round + rnd + 1)
+        return state, True
+
     def finish(self):
         """Process the rest of the data, then relinearize fully; returns CalibrationResult."""
         from memscal.graph.result import CalibrationResult
@@ -1354,65 +1405,36 @@ class Smoother:
         noise_assumed = {"gyro_rad_sqrt_s": self.prior.gyro_noise,
                          "accel_m_s_sqrt_s": self.prior.accel_noise}
         rng = np.random.default_rng(20261217)    # posterior draws: the same log, the same fit
-        rounds = max(0, self.cfg.adapt_rounds) if adapt or adapt_noise else 0
-        why = None
-        converged = True
+        rounds = max(0, self.cfg.adapt_rounds)
         drift_assumed = self._drift_model()
         self.lever_arm = None
-        before = None
-        for rnd in range(rounds + 1):
-            est, cov_of, graph, kinds, m, lin, c_lin = self._relinearize(
-                est, lin, c_lin, sigma, history, rnd)
-            if rnd == 0:
-                # the geometry first (a wrong arm looks like outliers and a wrong error
-                # model), then the outliers, then the error model
-                if "lever-arm" in (self.cfg.estimate_groups or ()):
-                    est, cov_of, graph, kinds, m, lin, c_lin = self._estimate_lever_arm(
-                        (est, cov_of, graph, kinds, m, lin, c_lin), sigma, history, 0)
-                est, cov_of, graph, kinds, m, lin, c_lin = self._reject_outliers(
-                    (est, cov_of, graph, kinds, m, lin, c_lin), sigma, history)
-                if self.cfg.vehicle is not None:
-                    est, cov_of, graph, kinds, m, lin, c_lin = self._tune_vehicle(
-                        (est, cov_of, graph, kinds, m, lin, c_lin), sigma, history)
-            if rnd == 0 and adapt:
-                why = self._contradicted(graph, est, kinds)
-                if self.cfg.adapt_reference_errors == "auto" and why is None:
-                    adapt = False
-            if not (adapt or adapt_noise):
-                break
-            after = (c_lin[:fx.CAL_DIM], np.sqrt(np.diag(cov_of(fx.C_KEY)))[:fx.CAL_DIM])
-            if before is not None:
-                shift, change = _result_change(before, after)
-                if self.reference_rounds:
-                    self.reference_rounds[-1].update(result_shift_sigma=shift,
-                                                     result_sigma_change=change)
-                if shift < SETTLED_SHIFT_SIGMA and change < SETTLED_SIGMA_CHANGE:
-                    break    # the model still moves, but no longer what it determines
-            if rnd == rounds:
-                converged = rounds == 0      # rounds used up, the model still moving
-                break
-            before = after
-            draws, how = reference_fit.draw_posterior(graph, est, cov_of, rng)
-            moved = 0.0
-            if adapt:
-                used = {"att": self.cfg.attitude_used("rimu_w" in m),
-                        "pos": self.cfg.use_position, "vel": self.cfg.use_velocity}
-                fits = reference_fit.fit_all(est, m, used, self.cfg, draws)
-                new_cfg = reference_fit.to_config(self.cfg, fits)
-                moved = reference_fit.changed(reference_fit.model_of(self.cfg),
-                                              reference_fit.model_of(new_cfg))
-                self.reference_rounds.append({"round": rnd + 1,
-                                              "fits": reference_fit.describe(fits),
-                                              "model_change": moved, "moments_from": how})
-                self.cfg = new_cfg
-            if adapt_noise:
-                moved = max(moved, self._adapt_noise(graph, est, kinds, m, draws, rnd, how))
-            if moved < reference_fit.ADAPT_TOLERANCE:
-                break
+        state = self._relinearize(est, lin, c_lin, sigma, history, 0)
+        # the geometry first (a wrong arm looks like outliers and a wrong error model), then
+        # the outliers, then the error model
+        if "lever-arm" in (self.cfg.estimate_groups or ()):
+            state = self._estimate_lever_arm(state, sigma, history, 0)
+        state = self._reject_outliers(state, sigma, history)
+        if self.cfg.vehicle is not None:
+            state = self._tune_vehicle(state, sigma, history)
+        auto = self.cfg.adapt_reference_errors == "auto"
+        why = self._contradicted(state[2], state[0], state[3]) if adapt else None
+        if adapt and auto and why is None:
+            adapt = False
+        state, converged = self._adapt_models(state, adapt, adapt_noise, rounds, sigma,
+                                              history, rng)
         self.drift_search: list[dict] = []
-        if adapt_drift and self._fit_drift(est, lin):
-            est, cov_of, graph, kinds, m, lin, c_lin = self._relinearize(
-                est, lin, c_lin, sigma, history, rounds + 1)
+        if adapt_drift and self._fit_drift(state[0], state[5]):
+            after_fit = history[-1]["reference_round"] + 1
+            state = self._relinearize(state[0], state[5], state[6], sigma, history, after_fit)
+            # the drift now explains part of what the reference error model did: where
+            # that contradicts the model, it is fitted too ("auto")
+            if not adapt and auto and self._gauss_markov_reference():
+                why = self._contradicted(state[2], state[0], state[3])
+                if why is not None:
+                    adapt = True
+                    state, converged = self._adapt_models(state, True, False, rounds, sigma,
+                                                          history, rng, after_fit)
+        est, cov_of, graph, kinds, m, lin, c_lin = state
         self.auto_held: list[dict] = []
         self.sigma_before_holding = None
         if self.cfg.auto_hold:
@@ -1424,7 +1446,7 @@ class Smoother:
                 self.auto_held = pairs
                 self.sigma_before_holding = np.sqrt(np.diag(full))
                 est, cov_of, graph, kinds, m, lin, c_lin = self._relinearize(
-                    est, lin, c_lin, sigma, history, rounds + 1)
+                    est, lin, c_lin, sigma, history, history[-1]["reference_round"] + 1)
         self.noise_model_fit = {"adapted": adapt_noise, "assumed": noise_assumed,
                                 "used": {"gyro_rad_sqrt_s": self.prior.gyro_noise,
                                          "accel_m_s_sqrt_s": self.prior.accel_noise},
