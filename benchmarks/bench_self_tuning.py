@@ -4,7 +4,7 @@ log's static span, memscal.noise.auto; reference error model from the residuals,
 memscal.graph.reference_fit).
 
     python benchmarks/bench_self_tuning.py [--seeds 1 2 3 4 5] [--driving 3600]
-        [--rows white gm_0.2x ...] [--jobs 2] [--out runs.jsonl] [--fit-drift]
+        [--rows white gm_0.2x ...] [--jobs 2] [--out runs.jsonl] [--no-fit-drift]
 
 Each drive: the independent simulator (memscal.sim.independent), gkv10-bench unit with
 gyro white noise 0.05 deg/sqrt(h), no noise model in the log, no reference IMU (the
@@ -145,8 +145,9 @@ def main(argv=None) -> int:
     ap.add_argument("--rows", nargs="+", default=list(ROWS))
     ap.add_argument("--driving", type=float, default=3600.0, help="driving time, s")
     ap.add_argument("--jobs", type=int, default=2)
-    ap.add_argument("--fit-drift", action="store_true",
-                    help="choose the drift model by maximum likelihood (adapt_drift)")
+    ap.add_argument("--fit-drift", action=argparse.BooleanOptionalAction, default=True,
+                    help="choose the drift model by maximum likelihood (adapt_drift, the "
+                         "default) or keep the default guess (--no-fit-drift)")
     ap.add_argument("--out", help="append a JSON line per drive to this file")
     ap.add_argument("--combine", nargs="+", help="summarize earlier --out files instead")
     a = ap.parse_args(argv)

@@ -9,6 +9,8 @@ Public names: add_tuning_options, tuning_options.
 
 from __future__ import annotations
 
+import argparse
+
 from memscal.cli.input_options import vec3
 from memscal.graph.config import ADAPT_CHOICES
 from memscal.vehicle import VEHICLES
@@ -30,10 +32,11 @@ def add_tuning_options(p) -> None:
                    help="fit the reference's error model (white and Gauss-Markov parts per "
                         "family) to the residuals and solve again: auto (default) when the "
                         "data contradict the assumed model, always, or never")
-    p.add_argument("--fit-drift", action="store_true",
+    p.add_argument("--fit-drift", action=argparse.BooleanOptionalAction, default=None,
                    help="choose the MEMS drift model (Gauss-Markov sigma and tau per triad) "
-                        "by maximum likelihood where the prior gives none, instead of the "
-                        "default guess; ~1 min more per hour of log (docs/smoother.md)")
+                        "by maximum likelihood where the prior gives none (the default; "
+                        "about 30 s more per hour of log), or keep the default guess "
+                        "(--no-fit-drift; docs/smoother.md)")
     p.add_argument("--vehicle", choices=VEHICLES,
                    help="the unit rides in a car: non-holonomic constraints (no lateral or "
                         "vertical velocity at the no-slip point) at every keyframe; against "
@@ -58,8 +61,8 @@ def tuning_options(args) -> dict:
         opts["auto_hold"] = True
     if args.adapt_reference:
         opts["adapt_reference_errors"] = args.adapt_reference
-    if getattr(args, "fit_drift", False):
-        opts["adapt_drift"] = True
+    if getattr(args, "fit_drift", None) is not None:
+        opts["adapt_drift"] = bool(args.fit_drift)
     if getattr(args, "vehicle", None):
         opts["vehicle"] = args.vehicle
     if getattr(args, "nhc_point_m", None):

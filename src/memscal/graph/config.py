@@ -132,10 +132,9 @@ class SmootherConfig:
     adapt_reference_errors: bool | str = "auto"
     adapt_rounds: int = 4
     # the MEMS drift's Gauss-Markov sigma and tau chosen by maximum likelihood where the
-    # prior's drift model came from the defaults (memscal.graph.drift_fit). Off by default:
-    # on the consumer unit of bench_self_tuning it made the sigmas pessimistic (NEES 15 of
-    # 24), and it costs ~70 s per hour of log; see docs/smoother.md
-    adapt_drift: bool = False
+    # prior's drift model came from the defaults (memscal.graph.drift_fit): the default
+    # drift is a guess that sets how pessimistic or optimistic every sigma is
+    adapt_drift: bool = True
     # the MEMS white noise densities (gyro, accelerometer) fitted the same way where neither
     # the factory document nor a standstill of the log gave them (memscal.noise.auto found
     # no static span): the configuration's defaults are guesses
