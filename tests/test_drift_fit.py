@@ -130,6 +130,8 @@ def test_drift_model_from_the_log_when_the_prior_has_none():
     assert a1["accel_sigma_m_s2"][0] == pytest.approx(acc["sigma_factor"]
                                                       * a0["accel_sigma_m_s2"][0])
     assert not gyr["used"] and dm["used"]["gyro_sigma_rad_s"] == dm["assumed"]["gyro_sigma_rad_s"]
+    said = [r for r in res.report["quality"]["reasons"] if "MEMS drift model fitted" in r]
+    assert len(said) == 1 and "accelerometers" in said[0] and "gyros" not in said[0]
     kept = calibrate(simulate_independent(IndependentConfig(
         seed=2, driving_s=300.0, stationary_s=60.0)).log, SmootherConfig(adapt_drift=True))
     assert kept.report["drift_model"]["adapted"] is False

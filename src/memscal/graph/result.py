@@ -25,6 +25,7 @@ from memscal.quality import (
     determination,
     too_little_determined,
 )
+from memscal.units import DEG_H, MG
 
 
 @dataclass
@@ -406,6 +407,19 @@ def _causes(report: dict) -> list[tuple[str, str]]:
                           if f in (rm["rounds"][-1]["fits"] if rm["rounds"] else {}))
         out.append(("info", f"reference error model adapted to the residuals ({rm['why']}): "
                     f"{words} of the reported sigmas (report.reference_model)"))
+    dm = report.get("drift_model")
+    if dm and dm["adapted"]:
+        u = dm["used"]
+        words = []
+        for x in dm["search"]:
+            if x["triad"] == "accel" and x["used"]:
+                words.append(f"accelerometers {u['accel_sigma_m_s2'][0] / MG:.3g} mg, tau "
+                             f"{u['accel_tau_s'][0]:.0f} s")
+            elif x["triad"] == "gyro" and x["used"]:
+                words.append(f"gyros {u['gyro_sigma_rad_s'][0] / DEG_H:.3g} deg/h, tau "
+                             f"{u['gyro_tau_s'][0]:.0f} s")
+        out.append(("info", "MEMS drift model fitted to the log, the prior having none: "
+                    f"Gauss-Markov {'; '.join(words)} (report.drift_model)"))
     to = report["time_offset"]
     found = to["total_s"] - (to["declared_by_log_s"] or 0.0)
     if to["estimated"] and abs(found) > max(1e-3, 5 * to["sigma_s"]):
