@@ -35,7 +35,7 @@ def add_tuning_options(p) -> None:
     p.add_argument("--fit-drift", action=argparse.BooleanOptionalAction, default=None,
                    help="choose the MEMS drift model (Gauss-Markov sigma and tau per triad) "
                         "by maximum likelihood where the prior gives none (the default; "
-                        "about 30 s more per hour of log), or keep the default guess "
+                        "30-70 s more per hour of log), or keep the default guess "
                         "(--no-fit-drift; docs/smoother.md)")
     p.add_argument("--vehicle", choices=VEHICLES,
                    help="the unit rides in a car: non-holonomic constraints (no lateral or "

@@ -25,8 +25,8 @@ a drive too short for its drift leaves the valley level toward short tau, where 
 fast drift leaves the whole slow error to the constant bias.
 Otherwise tau is the maximum's, and sigma^2 the mean of the profile at that tau (sigma on
 the log2 grid of SIGMA_RANGE, weights the likelihood, a flat prior in log sigma): where the
-likelihood is sharp that is the maximum; where it only says that the drift is small, not how small,
-the larger values the data do not exclude keep their weight.
+likelihood is sharp that is the maximum; where it only says that the drift is small, not
+how small, the larger values the data do not exclude keep their weight.
 
 The EM update of the same model (moments of the smoothed drift plus its posterior) was
 tried first and made tau 10-20x short; the likelihood is what EM climbs, evaluated directly.
@@ -92,6 +92,11 @@ def process_log_det(q_sigma: np.ndarray) -> float:
     return float(2.0 * np.sum(np.log(np.maximum(q_sigma, 1e-300))))
 
 
+def _in_box(p: tuple[float, float],
+            bounds: tuple[tuple[float, float], tuple[float, float]]) -> bool:
+    return all(lo <= x <= hi for x, (lo, hi) in zip(p, bounds, strict=True))
+
+
 def pattern_search(evaluate: Callable[[float, float], float], start: tuple[float, float],
                    bounds: tuple[tuple[float, float], tuple[float, float]],
                    steps=(1.0, 0.5), tol: float = 0.1, moves=VALLEY_MOVES
@@ -118,8 +123,7 @@ def pattern_search(evaluate: Callable[[float, float], float], start: tuple[float
             moved = False
             for d in moves:
                 p = (best[0] + h * d[0], best[1] + h * d[1])
-                if not (bounds[0][0] <= p[0] <= bounds[0][1]
-                        and bounds[1][0] <= p[1] <= bounds[1][1]):
+                if not _in_box(p, bounds):
                     continue
                 v = f(p)
                 if v < best_v - tol:
@@ -139,7 +143,7 @@ def tau_bounded_below(evaluate: Callable[[float, float], float], point: tuple[fl
     p = point
     while True:
         p = (p[0] - 0.5 * step, p[1] - step)
-        if not (bounds[0][0] <= p[0] <= bounds[0][1] and bounds[1][0] <= p[1] <= bounds[1][1]):
+        if not _in_box(p, bounds):
             return False
         if evaluate(*p) >= value + rise:
             return True

@@ -1099,6 +1099,7 @@ class Smoother:
         linear_fixed = fixed.linearize(est)
         ld = lin.as_dict()
         d_all = lin.drift if lin.drift.shape[0] == n_int else np.zeros((n_int, 6))
+        ordering: list = []      # the graph's structure is the same at every point: one COLAMD
         for name, sl, a_attr, from_default in (("accel", slice(0, 3), "gm_a_accel",
                                                 pr.gm_from_defaults[0]),
                                                ("gyro", slice(3, 6), "gm_a_gyro",
@@ -1108,10 +1109,7 @@ class Smoother:
             sigma0, a0 = pr.gm_sigma.copy(), getattr(pr, a_attr).copy()
             tau0 = float(1.0 / np.max(a0))
 
-            ordering: list = []          # the graph's structure is the same at every point
-
-            def evaluate(log2_s, log2_tau, sl=sl, a_attr=a_attr, sigma0=sigma0,
-                         ordering=ordering):
+            def evaluate(log2_s, log2_tau, sl=sl, a_attr=a_attr, sigma0=sigma0):
                 pr.gm_sigma = sigma0.copy()
                 pr.gm_sigma[sl] *= 2.0 ** log2_s
                 setattr(pr, a_attr, np.full(3, 2.0 ** -log2_tau))

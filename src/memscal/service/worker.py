@@ -12,8 +12,7 @@ into the spec's ``out_dir``. ``--serve --priority idle|nice [--cpus 0,1] --paren
 worker first takes its CPU priority and CPUs (ServiceConfig.worker_priority, worker_cpus)
 and dies with the service (PR_SET_PDEATHSIG, and a broken stdout pipe); set here rather than
 in a preexec_fn of the service, which would make the service fork() its whole address space
-with the GIL held (~20 ms with every
-query waiting) instead of vfork().
+with the GIL held (~20 ms with every query waiting) instead of vfork().
 
 Spec (JSON): job_id, kind ("calibrate" | "compare"), unit, log_path, options (see
 docs/api.md, submit), estimates_path (compare with a user's estimates) or null, out_dir.
