@@ -120,9 +120,10 @@ def test_observability_report_flags_what_a_car_cannot_excite(short_result):
     assert "accel.matrix[0][2]" in short_result.report["observability"]["poorly_determined"]
 
 
-def test_isam2_streaming_and_batch_lm_reach_the_same_optimum(short_drive):
-    """Same graph (first linearization, no chunk relinearization): iSAM2 fed in chunks vs
-    Levenberg-Marquardt on the whole graph."""
+def test_streaming_elimination_and_batch_lm_reach_the_same_optimum(short_drive):
+    """Same graph (first linearization, no chunk relinearization): the chunked elimination
+    fed as the log streams (memscal.graph.elimination) vs Levenberg-Marquardt on the whole
+    graph."""
     cfg = SmootherConfig(relinearize_chunks=False)
     cal = Smoother(short_drive.log.metadata, cfg)
     log = short_drive.log

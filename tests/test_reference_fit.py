@@ -88,8 +88,9 @@ def test_posterior_draws_have_the_posterior_covariance():
     g.add(gtsam.LinearContainerFactor(jf, v))
     marg = gtsam.Marginals(g, v)
     exact = marg.jointMarginalCovariance([1, 2]).fullMatrix()
+    # one keyframe per chunk: each draw is solved across two chunks of the elimination
     draws = rf.posterior_samples(g, v, marg.marginalCovariance, 3000,
-                                 np.random.default_rng(0))
+                                 np.random.default_rng(0), chunk_keyframes=1)
     x = np.array([np.concatenate([d.at(1), d.at(2)]) for d in draws])
     assert np.max(np.abs(np.cov(x.T) - exact)) < 0.1 * np.max(np.abs(exact))
 

@@ -63,8 +63,11 @@ def register(sub) -> None:
                    help="use the IMU stamps as logged, not regularized against the sample "
                         "counter (docs/timing.md)")
     add_tuning_options(p)
-    p.add_argument("--solver", choices=("isam2", "lm"), default="isam2",
-                   help="solver of the final relinearization passes (default isam2, QR)")
+    p.add_argument("--solver", choices=("qr", "lm"), default="qr",
+                   help="solver of the final relinearization passes: qr (default; Gauss-"
+                        "Newton, each step a QR elimination chunk by chunk, memory bounded "
+                        "by the chunk) or lm (Levenberg-Marquardt on the whole graph, for "
+                        "verification)")
     add_truth_option(p)
     p.add_argument("--report", metavar="OUT.png",
                    help="plot: estimates with 3-sigma while streaming, drift series, dS")

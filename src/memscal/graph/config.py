@@ -40,8 +40,9 @@ def tuning_fields(options: dict) -> dict:
 class SmootherConfig:
     """What the smoother uses and how it solves.
 
-    Keyframes every ``keyframe_dt_s``; iSAM2 is updated once per ``chunk_keyframes``
-    keyframes while the log streams in, each chunk preintegrated with the estimate so far;
+    Keyframes every ``keyframe_dt_s``; every ``chunk_keyframes`` keyframes the chunk is
+    eliminated onto the globals and its last keyframes while the log streams in
+    (memscal.graph.elimination), each chunk preintegrated with the estimate so far;
     up to ``outer_iterations`` re-preintegrations of the whole log with the current
     coefficients follow (the final full relinearization), ending when a pass moved no
     calibration variable by more than ``convergence_sigma`` of its sigma. Convergence is
@@ -109,7 +110,8 @@ class SmootherConfig:
     imu_substeps: int = 10
     outer_iterations: int = 3
     convergence_sigma: float = 0.3
-    final_solver: str = "isam2"         # "isam2" (batch, QR) or "lm" (Levenberg-Marquardt)
+    final_solver: str = "qr"            # "qr" (Gauss-Newton, chunked QR) or "lm" (Levenberg-
+    #                                     Marquardt, whole graph: for verification)
     use_attitude: bool | None = None    # None: only without reference IMU increments
     use_velocity: bool = True
     use_position: bool = True

@@ -45,6 +45,7 @@ import gtsam
 import numpy as np
 
 from memscal.graph import factors as fx
+from memscal.graph.elimination import chunk_plan, solve_linear
 from memscal.reference_model import FAMILIES
 
 #: "auto" adapts when a reference family's chi2/dim exceeds this (or is below memscal.quality's
@@ -168,15 +169,17 @@ _ETA_FRACTION = 1e-4
 
 
 def posterior_samples(graph: gtsam.NonlinearFactorGraph, est: gtsam.Values, cov_of,
-                      n: int, rng: np.random.Generator) -> list[gtsam.VectorValues]:
+                      n: int, rng: np.random.Generator, chunk_keyframes: int
+                      ) -> list[gtsam.VectorValues]:
     """n draws of x - x^ from the Gaussian posterior of the graph linearized at est (its
     optimum): delta = (A^T A)^-1 g with g = A^T eps, eps ~ N(0, I) per whitened row (none
     on a constrained factor's hard rows; Hessian factors, the linearized IMU factors: a
     square root of their information), so Cov(delta) = (A^T A)^-1.
     The linear term g enters as one factor per variable, ||sqrt(eta) d - g / sqrt(eta)||^2
-    (eta 1e-4 of the variable's marginal information; cov_of(key) gives marginals), and
-    the graph is solved by iSAM2 with QR (as the smoother solves it: Cholesky meets
-    indeterminate systems here)."""
+    (eta 1e-4 of the variable's information; cov_of(key): its covariance, the marginal of
+    a global, a keyframe variable's given its clique's separator), and the linear graph
+    is solved as the smoother solves it (memscal.graph.elimination: QR, chunk by chunk;
+    Cholesky meets indeterminate systems here)."""
     gfg = graph.linearize(est)
     keys = list(est.keys())
     zero = est.zeroVectors()
@@ -190,6 +193,7 @@ def posterior_samples(graph: gtsam.NonlinearFactorGraph, est: gtsam.Values, cov_
         for k in ks:
             scale[k] = var
     out = []
+    plan = None
     for _ in range(n):
         grad = est.zeroVectors()
         extra: dict[int, np.ndarray] = {}
@@ -207,20 +211,16 @@ def posterior_samples(graph: gtsam.NonlinearFactorGraph, est: gtsam.Values, cov_
             for key in f.keys():
                 extra[key] = extra.get(key, 0.0) + z[o:o + dims[key]]
                 o += dims[key]
-        g2 = gtsam.NonlinearFactorGraph()
-        g2.push_back(graph)
+        g2 = gtsam.GaussianFactorGraph()
+        g2.push_back(gfg)
         for key in keys:
             se = np.sqrt(_ETA_FRACTION / np.maximum(scale[key], 1e-300))
             lin = grad.at(key) + extra.get(key, 0.0)
-            jf = gtsam.JacobianFactor(key, np.diag(se), lin / se,
-                                      gtsam.noiseModel.Unit.Create(dims[key]))
-            g2.add(gtsam.LinearContainerFactor(jf, est))
-        p = gtsam.ISAM2Params()
-        p.setFactorization("QR")
-        p.enableRelinearization = False
-        isam = gtsam.ISAM2(p)
-        isam.update(g2, est)
-        out.append(isam.getDelta())
+            g2.push_back(gtsam.JacobianFactor(key, np.diag(se), lin / se,
+                                              gtsam.noiseModel.Unit.Create(dims[key])))
+        if plan is None:        # every draw's graph has the same structure
+            plan = chunk_plan((g2.at(i).keys() for i in range(g2.size())), chunk_keyframes)
+        out.append(solve_linear(g2, chunk_keyframes, plan)[0])
     return out
 
 
@@ -251,11 +251,13 @@ def _normalized(refk, ks: np.ndarray, errs_e: dict[str, np.ndarray]) -> dict[str
 
 
 def draw_posterior(graph: gtsam.NonlinearFactorGraph, est: gtsam.Values, cov_of,
-                   rng: np.random.Generator) -> tuple[list[gtsam.VectorValues], str]:
+                   rng: np.random.Generator, chunk_keyframes: int
+                   ) -> tuple[list[gtsam.VectorValues], str]:
     """POSTERIOR_SAMPLES posterior draws (posterior_samples), or none where the linear
     system cannot be solved; with a line saying which."""
     try:
-        draws = posterior_samples(graph, est, cov_of, POSTERIOR_SAMPLES, rng)
+        draws = posterior_samples(graph, est, cov_of, POSTERIOR_SAMPLES, rng,
+                                  chunk_keyframes)
         return draws, f"residuals plus {POSTERIOR_SAMPLES} posterior draws"
     except RuntimeError as exc:          # an indeterminate linear system
         return [], f"residuals only (posterior draws failed: {str(exc).splitlines()[0]})"

@@ -85,7 +85,8 @@ class CalibrationResult:
                                      gauss_markov=gm_a,
                                      noise_density=np.full(3, prior.accel_noise)),
             unit_serial=meta.unit_serial, imu_model=meta.imu_model, source_kind="smoother",
-            source_detail="memscal.graph factor-graph smoother (iSAM2 + full relinearization)",
+            source_detail="memscal.graph factor-graph smoother (chunked QR elimination + full "
+                          "relinearization)",
             mounting=mount_doc)
         cfg = smoother.cfg
         weak = [n for n, r in zip(fx.CAL_NAMES, ratio, strict=True) if r > 0.5]
@@ -127,7 +128,7 @@ class CalibrationResult:
             "gnss_alignment": meta.extra.get("gnss_alignment"),
             "solver": {
                 "keyframes": int(smoother.kf.size), "keyframe_dt_s": kf_dt,
-                "chunk_keyframes": cfg.chunk_keyframes, "isam2_chunks": len(smoother.partials),
+                "chunk_keyframes": cfg.chunk_keyframes, "chunks": len(smoother.partials),
                 "final_solver": cfg.final_solver, "outer_iterations": history,
                 "factors": len(kinds), "timings_s": dict(smoother.timings),
                 "factors_used": {"attitude": cfg.attitude_used(

@@ -31,6 +31,7 @@ from memscal.graph import drift_fit, groups, problem, reference_fit
 from memscal.graph import factors as fx
 from memscal.graph._kernels import interval_subdeltas, matrix_error_sensitivities
 from memscal.graph.config import SmootherConfig
+from memscal.graph.elimination import ChunkedElimination, chunk_plan, keyframe_of, solve_linear
 from memscal.graph.prior import CalibrationPrior
 from memscal.io.records import CalibrationLog, ImuSamples, LogMetadata, ReferenceNav
 from memscal.io.timing import SampleClock
@@ -280,10 +281,12 @@ class Smoother:
         self._spacing: dict[str, float] = {}     # median sample spacing per stream, s
         self._prev_ref: dict | None = None       # last keyframe on the reference (factors)
         self.lin = _Lin.from_c(self.prior.mean, np.zeros((0, 6)))
-        self.isam = None
+        self.elim: ChunkedElimination | None = None   # the streaming pass's elimination
+        self.theta: gtsam.Values | None = None         # ... and its linearization point
         self.k_done = 0            # intervals already in the graph
         self.kf: Epochs | None = None
-        self.timings: dict[str, float] = {"preintegration": 0.0, "isam2": 0.0, "final": 0.0}
+        self.timings: dict[str, float] = {"preintegration": 0.0, "elimination": 0.0,
+                                         "final": 0.0}
         self.partials: list[PartialEstimate] = []
         self._t0 = None
         # per interval: mean corrected [specific force, rate] and their rates of change
@@ -434,8 +437,15 @@ class Smoother:
             return got
         mems = self._mems.get()
         gap_dt = increments.GAP_FACTOR * self._stream_spacing("mems", mems.time_s)
-        split = increments.split_at(mems.time_s + tau, mems.dtheta_rad, mems.dvel_m_s,
-                                    1.0 / self.meta.mems_rate_hz, st["times"], gap_dt)
+        # the samples around the chunk only: a shifted copy of the whole stream per chunk
+        # would make a long log's cost quadratic
+        a, b = np.searchsorted(mems.time_s, [st["times"][0] - tau - 1.0,
+                                             st["times"][-1] - tau + 1.0])
+        a, b = max(int(a) - 1, 0), min(int(b) + 1, mems.time_s.size)
+        first_dt = (1.0 / self.meta.mems_rate_hz if a == 0
+                    else float(mems.time_s[a] - mems.time_s[a - 1]))
+        split = increments.split_at(mems.time_s[a:b] + tau, mems.dtheta_rad[a:b],
+                                    mems.dvel_m_s[a:b], first_dt, st["times"], gap_dt)
         out = {"tau": tau, "split": split, "mems_ok": ~split.interval_has_gap()}
         self._split_cache[key] = out
         return out
@@ -490,8 +500,9 @@ class Smoother:
         if rimu is None or not self.cfg.use_increments:
             return {}
         times, ref_w = st["times"], st["ref_w"]
-        dth_r, dv_r, dt_r, idx_r, ok = problem.reference_imu_for_mems(rimu, ref_w, self.meta,
-                                                                      times, att_err)
+        dth_r, dv_r, dt_r, idx_r, ok = problem.reference_imu_for_mems(
+            rimu, ref_w, self.meta, times, att_err,
+            self._stream_spacing("reference_imu", rimu.time_s))
         n_sub = max(1, min(self.cfg.imu_substeps, int(np.min(np.diff(idx_r)))))
         th_s, v_s, p_s, dt_s = interval_subdeltas(dth_r, dv_r, dt_r, idx_r, n_sub)
         th_s, v_s, p_s = fx.coriolis_precompensated(th_s, v_s, p_s, dt_s,
@@ -942,16 +953,12 @@ class Smoother:
         if kf is None:
             return None
         n_int = kf.size - 1
-        if self.isam is None:
-            # QR: Cholesky meets indeterminate systems (information spans 1e-2 .. 1e16).
-            # No relinearization while streaming: the linear factors are exact and the
-            # nonlinear ones start at the reference (attitude within ~1e-4 rad), and a
-            # relinearization of drifted positions re-eliminated most of the tree (1 s per
-            # update after an hour). The final full relinearization makes the result exact.
-            p = gtsam.ISAM2Params()
-            p.setFactorization("QR")
-            p.enableRelinearization = False
-            self.isam = gtsam.ISAM2(p)
+        if self.elim is None:
+            # the chunks' factors are linearized once, at the values they bring (the
+            # reference's poses; attitude within ~1e-4 rad): the final full relinearization
+            # makes the result exact
+            self.elim = ChunkedElimination()
+            self.theta = gtsam.Values()
             self.kinds: list[str] = []
         chunk = self.cfg.chunk_keyframes
         est = None
@@ -971,26 +978,38 @@ class Smoother:
             graph, values, kinds, _ = self._factors(kf, lo, hi, self.lin, m, lo == 0, u_prev,
                                                     d_all, lin_prev=lin_prev)
             t0 = time.perf_counter()
-            self.isam.update(graph, values)
+            self.theta.insert(values)
+            self.elim.add(graph.linearize(self.theta), self._carried_while_streaming(hi))
             self.kinds += kinds
             self.k_done = hi
             self._chunks_done += 1
-            # an estimate costs a back-substitution through the whole tree (C sits in every
-            # clique), so it is taken after every chunk at first, then every n/10-th chunk:
-            # O(K log K) in all instead of O(K^2); always at the end of the data
-            every = max(1, self._chunks_done // 10)
-            if self._chunks_done % every == 0 or (final and hi == n_int):
-                c = self.isam.calculateEstimateVector(fx.C_KEY)
-                cov = self.isam.marginalCovariance(fx.C_KEY)
-                est = PartialEstimate(float(kf.time_s[hi]), hi + 1, c, np.sqrt(np.diag(cov)))
-                self.partials.append(est)
-            self.timings["isam2"] += time.perf_counter() - t0
+            delta, cov_of = self.elim.separator()
+            c = self.theta.atVector(fx.C_KEY) + delta.at(fx.C_KEY)
+            est = PartialEstimate(float(kf.time_s[hi]), hi + 1, c,
+                                  np.sqrt(np.diag(cov_of(fx.C_KEY))))
+            self.partials.append(est)
+            self.timings["elimination"] += time.perf_counter() - t0
             frac = None
             if self.expected_end_s:
                 frac = min(1.0, (kf.time_s[hi] - kf.time_s[0]) /
                            max(self.expected_end_s - kf.time_s[0], 1e-9))
             self.progress("smoothing", 0.8 * frac if frac is not None else 0.0, est)
         return est
+
+    def _carried_while_streaming(self, hi: int) -> Callable[[int], bool]:
+        """Which variables the next chunk's factors may still use, after keyframes ..hi:
+        the globals, keyframes hi-1 and hi (the drift factor of interval hi joins B(hi-1)
+        and B(hi)), the last keyframe on the reference (the next reference factor is
+        differenced from it, across any outage) and the anchor of a standstill that goes
+        on. ChunkedElimination refuses a later factor on anything else."""
+        prev = None if self._prev_ref is None else self._prev_ref["k"]
+        run = self._run_of.get(hi)
+        anchor = None if run is None else fx.S(run)
+
+        def keep(key: int) -> bool:
+            k = keyframe_of(key)
+            return k is None or k >= hi - 1 or k == prev or key == anchor
+        return keep
 
     def _full_graph(self, lin: _Lin, init: gtsam.Values | None = None, m: dict | None = None):
         """The whole graph under corrections lin (one linearization of the data; ``m``:
@@ -1005,15 +1024,22 @@ class Smoother:
         return graph, values, kinds, m
 
     def _solve(self, graph, values):
-        """Optimize; returns (estimate, function giving a variable's marginal covariance)."""
-        if self.cfg.final_solver == "isam2":
-            p = gtsam.ISAM2Params()
-            p.setFactorization("QR")
-            isam = gtsam.ISAM2(p)
-            isam.update(graph, values)
-            for _ in range(3):
-                isam.update()
-            return isam.calculateEstimate(), isam.marginalCovariance
+        """Optimize; returns (estimate, function giving a global variable's marginal
+        covariance). Gauss-Newton, each step a chunked QR elimination (memscal.graph.
+        elimination), until a step moves the calibration by less than GAUSS_NEWTON_SIGMA
+        of its sigmas (the start, the streaming pass's solution preintegrated anew, is
+        within a few hundredths of them)."""
+        if self.cfg.final_solver != "lm":
+            n = self.cfg.chunk_keyframes
+            plan = chunk_plan((graph.at(i).keys() for i in range(graph.size())), n)
+            est = values
+            for _ in range(GAUSS_NEWTON_STEPS):
+                delta, cov_of = solve_linear(graph.linearize(est), n, plan)
+                est = est.retract(delta)
+                sigma = np.sqrt(np.diag(cov_of(fx.C_KEY)))
+                if np.max(np.abs(delta.at(fx.C_KEY)) / sigma) < GAUSS_NEWTON_SIGMA:
+                    break
+            return est, cov_of
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(50)
         params.setRelativeErrorTol(1e-10)
@@ -1022,17 +1048,7 @@ class Smoother:
         params.setLinearSolverType("MULTIFRONTAL_QR")
         est = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
 
-        solved: list = []
-
-        def covariance(key):
-            if not solved:
-                p = gtsam.ISAM2Params()
-                p.setFactorization("QR")
-                solved.append(gtsam.ISAM2(p))
-                solved[0].update(graph, est)
-            return solved[0].marginalCovariance(key)
-
-        return est, covariance
+        return est, solve_linear(graph.linearize(est), self.cfg.chunk_keyframes)[1]
 
     def _drift_series(self, est, lins: list[tuple[int, int, _Lin]]) -> np.ndarray:
         """d(k) = (I + K^) B(k) - (b - b^) - (K - K^) u(k) - (tau - tau^) (I + K^) du(k)
@@ -1350,7 +1366,8 @@ class Smoother:
             if rnd == rounds:
                 return state, rounds == 0          # rounds used up, the model still moving
             before = after
-            draws, how = reference_fit.draw_posterior(graph, est, cov_of, rng)
+            draws, how = reference_fit.draw_posterior(graph, est, cov_of, rng,
+                                                        self.cfg.chunk_keyframes)
             moved = 0.0
             if adapt:
                 used = {"att": self.cfg.attitude_used("rimu_w" in m),
@@ -1377,18 +1394,18 @@ class Smoother:
 
         self._flush_clocks()
         self.step(final=True)
-        if self.isam is None or self.kf is None:
+        if self.elim is None or self.kf is None:
             raise MemscalError("not enough overlapping MEMS and reference data to calibrate")
         t0 = time.perf_counter()
-        est = self.isam.calculateEstimate()
+        est = self.theta.retract(self.elim.solve())
         n_int = self.kf.size - 1
         drift = self._drift_series(est, self._chunk_lins)
         history = []
-        sigma = np.sqrt(np.diag(self.isam.marginalCovariance(fx.C_KEY)))
+        sigma = np.sqrt(np.diag(self.elim.covariance(fx.C_KEY)))
         c_lin = est.atVector(fx.C_KEY)
         # the streaming solver and the per-chunk inputs are no longer needed: free them
         # before the whole graph is built again
-        self.isam = None
+        self.elim = self.theta = None
         self._static_cache = {k: v for k, v in self._static_cache.items()
                               if k == (0, n_int)}
         self._split_cache = {}
@@ -1462,6 +1479,11 @@ class Smoother:
         self.timings["final"] = time.perf_counter() - t0
         return CalibrationResult.build(self, est, cov, graph, kinds, m, lin, history, rb_cov)
 
+
+#: Gauss-Newton steps of a final solve at most, and the step of the calibration (in its
+#: sigmas) below which it has converged: the next step is of the order of its square.
+GAUSS_NEWTON_STEPS = 4
+GAUSS_NEWTON_SIGMA = 0.1
 
 #: Re-solves with a wider NHC sigma at most, and the vehicle factors' chi2/dim above which
 #: their sigma is widened (memscal.quality's warn limit).

@@ -131,10 +131,13 @@ def split_at(time_s: np.ndarray, dtheta_rad: np.ndarray, dvel_m_s: np.ndarray,
     if b[0] < t_start - ON_SAMPLE_S or b[-1] > time_s[-1] + ON_SAMPLE_S:
         raise ValueError(f"interval ends {b[0]:.6f}..{b[-1]:.6f} s lie outside the samples "
                          f"{t_start:.6f}..{time_s[-1]:.6f} s")
-    # work on the samples around the bounds only (a window of the stream): j0 holds b[0]
-    ends = np.concatenate([[t_start], time_s])
-    j0 = int(np.clip(np.searchsorted(ends, b[0] - ON_SAMPLE_S, side="left") - 1, 0, n - 1))
-    j1 = int(np.clip(np.searchsorted(ends, b[-1] + ON_SAMPLE_S, side="left") - 1, 0, n - 1))
+    # work on the samples around the bounds only (a window of the stream): j0 holds b[0].
+    # Sample ends [t_start, time_s...] searched without building them (a copy of the whole
+    # stream per call made a streamed log's cost quadratic in its length)
+    def end_index(x: float) -> int:
+        return int(x > t_start) + int(np.searchsorted(time_s, x, side="left"))
+    j0 = int(np.clip(end_index(b[0] - ON_SAMPLE_S) - 1, 0, n - 1))
+    j1 = int(np.clip(end_index(b[-1] + ON_SAMPLE_S) - 1, 0, n - 1))
     lo, hi = max(j0 - 2, 0), min(j1 + 3, n)          # samples lo..hi-1, stencil margins
     t_c, c = cumulative(time_s[lo:hi], np.hstack([dtheta_rad[lo:hi], dvel_m_s[lo:hi]]),
                         first_dt_s if lo == 0 else time_s[lo] - time_s[lo - 1])

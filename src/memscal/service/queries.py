@@ -70,8 +70,8 @@ def check_options(options: Any) -> dict:
     if not 1 <= options.get("chunk_keyframes", 1) <= 100000:
         raise RequestError("submit: option chunk_keyframes must be within 1..100000",
                            "bad_payload")
-    if options.get("final_solver", "isam2") not in ("isam2", "lm"):
-        raise RequestError("submit: option final_solver must be 'isam2' or 'lm'",
+    if options.get("final_solver", "qr") not in ("qr", "lm"):
+        raise RequestError("submit: option final_solver must be 'qr' or 'lm'",
                            "bad_payload")
     if options.get("adapt_reference_errors", "auto") not in ADAPT_CHOICES:
         raise RequestError("submit: option adapt_reference_errors must be one of "

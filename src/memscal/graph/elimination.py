@@ -1,0 +1,184 @@
+"""Elimination of a linearized calibration graph in time order, chunk by chunk.
+
+The graph is a chain of keyframe variables (X, V, B, S, EA, EP, EV of keyframe k) tied to
+a few global variables (the calibration C, the reference IMU bias RB, the mounting M) that
+sit in every clique. Each chunk's variables that no later factor uses are eliminated (QR,
+multifrontal) onto the separator they share with what follows: the globals and the chunk's
+last keyframes. The separator's factors are carried into the next chunk; the chunk's
+conditionals are kept for back-substitution. What remains after the last chunk is a small
+graph on the separator, which gives the globals' exact marginals (everything else has been
+eliminated from it). The arithmetic is the batch solve's in another order: the solution
+equals a whole-graph QR solve to round-off.
+
+Memory: the conditionals (R and S of each clique, ~15 x 60 numbers per keyframe) and one
+chunk's factors, not iSAM2's tree with its cached separator factors (~180 kB per keyframe
+with the globals in every clique); time: one partial elimination per chunk instead of an
+iSAM2 update, about 0.2 ms per keyframe.
+
+Public names: ChunkedElimination, chunk_plan, keyframe_of, solve_linear, GLOBAL_KEYS.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+
+import gtsam
+import numpy as np
+
+from memscal.errors import MemscalError
+from memscal.graph import factors as fx
+
+#: The variables not indexed by a keyframe, eliminated last.
+GLOBAL_KEYS = frozenset((fx.C_KEY, fx.RB_KEY, fx.M_KEY))
+_INDEX_MASK = (1 << 56) - 1      # a gtsam Symbol: character in the top byte, index below
+
+
+def keyframe_of(key: int) -> int | None:
+    """The keyframe index of a variable (gtsam Symbol index), None for a global one."""
+    return None if key in GLOBAL_KEYS else key & _INDEX_MASK
+
+
+class ChunkedElimination:
+    """Forward elimination of a graph fed chunk by chunk (``add``), then the separator's
+    solve and back-substitution (``solve``). ``add`` refuses a factor on a variable that an
+    earlier chunk already eliminated: the caller's keep rule was wrong, and the result would
+    silently drop that information."""
+
+    def __init__(self):
+        self.carried = gtsam.GaussianFactorGraph()
+        self._trees: list[tuple[gtsam.GaussianBayesTree, list[int]]] = []
+        self._eliminated: set[int] = set()
+        self._separator: tuple | None = None
+        self._solution: gtsam.VectorValues | None = None
+
+    def add(self, factors: gtsam.GaussianFactorGraph, keep: Callable[[int], bool]) -> None:
+        """Join ``factors`` with the carried separator and eliminate every variable for
+        which keep(key) is false (in keyframe order); the rest is carried on."""
+        keys = set(factors.keyVector())
+        early = keys & self._eliminated
+        if early:
+            raise MemscalError(f"internal error: a factor of a later chunk uses "
+                               f"{len(early)} variable(s) already eliminated, e.g. "
+                               f"{gtsam.DefaultKeyFormatter(next(iter(early)))}")
+        graph = gtsam.GaussianFactorGraph()
+        graph.push_back(self.carried)
+        graph.push_back(factors)
+        keys |= set(self.carried.keyVector())
+        gone = sorted((k for k in keys if not keep(k)),
+                      key=lambda k: (keyframe_of(k) or 0, k))
+        if not gone:
+            self.carried = graph
+            return
+        ordering = gtsam.Ordering()
+        for k in gone:
+            ordering.push_back(k)
+        tree, self.carried = graph.eliminatePartialMultifrontal(ordering, gtsam.EliminateQR)
+        self._trees.append((tree, gone))
+        self._eliminated.update(gone)
+        self._separator = None
+
+    def separator(self) -> tuple[gtsam.VectorValues, Callable[[int], np.ndarray]]:
+        """The carried variables' solution given everything added so far, and a function
+        giving one carried variable's marginal covariance: the separator eliminated (QR)
+        with that variable last, whose own conditional R then holds its marginal
+        information (gtsam's BayesTree.marginalCovariance factors by Cholesky, which meets
+        indeterminate systems here, e.g. the biases at a standstill)."""
+        if self._separator is None:
+            graph = self.carried
+            ordering = gtsam.Ordering.ColamdGaussianFactorGraph(graph)
+            solution = graph.eliminateMultifrontal(ordering, gtsam.EliminateQR).optimize()
+            marginals: dict[int, np.ndarray] = {}
+
+            def marginal(key: int) -> np.ndarray:
+                if key not in marginals:
+                    last = gtsam.Ordering.ColamdConstrainedLastGaussianFactorGraph(
+                        graph, [key])
+                    net = graph.eliminateSequential(last, gtsam.EliminateQR)
+                    marginals[key] = _conditional_covariance(net.back())
+                return marginals[key]
+            self._separator = (solution, marginal)
+        return self._separator
+
+    def covariance(self, key: int) -> np.ndarray:
+        """A carried variable's marginal covariance given everything added so far. For an
+        eliminated variable (after ``solve``): its covariance conditional on its clique's
+        separator (the next keyframes and the globals held), smaller than its marginal, for
+        scaling only."""
+        if key not in self._eliminated:
+            return self.separator()[1](key)
+        if self._solution is None:
+            raise KeyError(f"{gtsam.DefaultKeyFormatter(key)}: solve() first")
+        cond = next(tree[key].conditional() for tree, gone in self._trees if key in gone)
+        frontals = cond.solve(self._solution)       # the frontal variables and their sizes
+        at = 0
+        for k in cond.keys():
+            n = frontals.at(k).size
+            if k == key:
+                return _conditional_covariance(cond)[at:at + n, at:at + n]
+            at += n
+        raise KeyError(key)
+
+    def solve(self) -> gtsam.VectorValues:
+        """Every variable's solution: the separator's, then each chunk's conditionals
+        back-substituted, the last chunk first."""
+        delta = gtsam.VectorValues(self.separator()[0])
+        for tree, gone in reversed(self._trees):
+            done: set[int] = set()
+            for k in reversed(gone):
+                cond = tree[k].conditional()
+                first = cond.firstFrontalKey()
+                if first not in done:
+                    done.add(first)
+                    delta.insert(cond.solve(delta))
+        self._solution = delta
+        return delta
+
+
+def _conditional_covariance(cond: gtsam.GaussianConditional) -> np.ndarray:
+    """The covariance of a conditional's frontal variables given its parents, (R^T R)^-1
+    with R's rows scaled by their noise sigmas where they are not unit."""
+    r_inv = np.linalg.inv(cond.R())
+    model = cond.get_model()
+    if model is not None:
+        r_inv = r_inv * model.sigmas()
+    return r_inv @ r_inv.T
+
+
+def chunk_plan(factor_keys: Iterable[Iterable[int]], chunk_keyframes: int
+               ) -> tuple[list[list[int]], dict[int, int]]:
+    """For a graph's factors (their keys, in graph order): the factors of each chunk (a
+    factor belongs to the chunk of its latest keyframe; factors on globals alone to the
+    first) and the last chunk that uses each keyframe variable."""
+    chunk_of: list[int] = []
+    last: dict[int, int] = {}
+    for keys in factor_keys:
+        local = [k for k in keys if k not in GLOBAL_KEYS]
+        c = max(k & _INDEX_MASK for k in local) // chunk_keyframes if local else 0
+        chunk_of.append(c)
+        for k in local:
+            if last.get(k, -1) < c:
+                last[k] = c
+    by_chunk: list[list[int]] = [[] for _ in range(max(chunk_of, default=0) + 1)]
+    for i, c in enumerate(chunk_of):
+        by_chunk[c].append(i)
+    return by_chunk, last
+
+
+def solve_linear(graph: gtsam.GaussianFactorGraph, chunk_keyframes: int,
+                 plan: tuple[list[list[int]], dict[int, int]] | None = None
+                 ) -> tuple[gtsam.VectorValues, Callable[[int], np.ndarray]]:
+    """Solve a whole linearized graph chunk by chunk (QR); returns (solution, its
+    ChunkedElimination's covariance: a global variable's marginal covariance). ``plan``:
+    chunk_plan of the graph's factors, where already made (the factors of every
+    linearization of one nonlinear graph have the same keys)."""
+    if plan is None:
+        plan = chunk_plan((graph.at(i).keys() for i in range(graph.size())),
+                          chunk_keyframes)
+    by_chunk, last = plan
+    elim = ChunkedElimination()
+    for c, idx in enumerate(by_chunk):
+        part = gtsam.GaussianFactorGraph()
+        for i in idx:
+            part.push_back(graph.at(i))
+        elim.add(part, lambda k, c=c: k in GLOBAL_KEYS or last.get(k, c + 1) > c)
+    return elim.solve(), elim.covariance
