@@ -62,19 +62,21 @@ def test_a_factor_on_an_eliminated_variable_is_refused():
     assert elim.solve().at(b) == pytest.approx([1.0])
 
 
-def test_an_eliminated_variables_covariance_is_conditional_and_smaller():
-    """x0 - x1 = 0 (sigma 1) and x0 = 1 (sigma 1): x1's marginal variance is 2, x0's
-    marginal 1 but given x1 held 0.5 (what ``covariance`` gives for an eliminated one)."""
-    a, b = gtsam.symbol("x", 0), gtsam.symbol("x", 1)
-    unit = gtsam.noiseModel.Unit.Create(1)
-    g = gtsam.GaussianFactorGraph()
-    g.push_back(gtsam.JacobianFactor(a, np.eye(1), b, -np.eye(1), np.zeros(1), unit))
-    g.push_back(gtsam.JacobianFactor(a, np.eye(1), np.ones(1), unit))
-    elim = el.ChunkedElimination()
-    elim.add(g, keep=lambda k: k == b)
-    elim.solve()
-    assert float(elim.covariance(b)[0, 0]) == pytest.approx(2.0)
-    assert float(elim.covariance(a)[0, 0]) == pytest.approx(0.5)
+def test_kept_variables_have_their_marginals_and_eliminated_ones_none(linear_graph):
+    """A keyframe variable carried to the end (``marginal_keys``) has gtsam's batch
+    marginal covariance; asking for one that was eliminated is a KeyError, not a number
+    that would look like a marginal."""
+    _, values, lin, _, _ = linear_graph
+    tree = lin.eliminateMultifrontal(gtsam.Ordering.ColamdGaussianFactorGraph(lin),
+                                     gtsam.EliminateQR)
+    n_v = sum(1 for k in values.keys() if gtsam.Symbol(k).chr() == ord("v"))
+    probe = fx.V(n_v // 2)
+    _, cov_of = el.solve_linear(lin, 100, marginal_keys=[probe])
+    exact = tree.marginalCovariance(probe)
+    np.testing.assert_allclose(cov_of(probe), exact, rtol=1e-4,
+                               atol=1e-4 * np.max(np.diag(exact)))
+    with pytest.raises(KeyError):
+        cov_of(fx.V(0))
 
 
 @pytest.mark.parametrize("case", ["outage", "standstill"])

@@ -10,10 +10,10 @@ graph on the separator, which gives the globals' exact marginals (everything els
 eliminated from it). The arithmetic is the batch solve's in another order: the solution
 equals a whole-graph QR solve to round-off.
 
-Memory: the conditionals (R and S of each clique, ~15 x 60 numbers per keyframe) and one
-chunk's factors, not iSAM2's tree with its cached separator factors (~180 kB per keyframe
-with the globals in every clique); time: one partial elimination per chunk instead of an
-iSAM2 update, about 0.2 ms per keyframe.
+Memory: the conditionals (~35 kB per keyframe in gtsam's cliques) and one chunk's factors,
+not iSAM2's tree with its cached separator factors (~180 kB per keyframe with the globals
+in every clique); time: one partial elimination per chunk instead of an iSAM2 update,
+about 0.15 ms per keyframe.
 
 Public names: ChunkedElimination, chunk_plan, keyframe_of, solve_linear, GLOBAL_KEYS.
 """
@@ -49,7 +49,6 @@ class ChunkedElimination:
         self._trees: list[tuple[gtsam.GaussianBayesTree, list[int]]] = []
         self._eliminated: set[int] = set()
         self._separator: tuple | None = None
-        self._solution: gtsam.VectorValues | None = None
 
     def add(self, factors: gtsam.GaussianFactorGraph, keep: Callable[[int], bool]) -> None:
         """Join ``factors`` with the carried separator and eliminate every variable for
@@ -100,29 +99,20 @@ class ChunkedElimination:
         return self._separator
 
     def covariance(self, key: int) -> np.ndarray:
-        """A carried variable's marginal covariance given everything added so far. For an
-        eliminated variable (after ``solve``): its covariance conditional on its clique's
-        separator (the next keyframes and the globals held), smaller than its marginal, for
-        scaling only."""
-        if key not in self._eliminated:
-            return self.separator()[1](key)
-        if self._solution is None:
-            raise KeyError(f"{gtsam.DefaultKeyFormatter(key)}: solve() first")
-        cond = next(tree[key].conditional() for tree, gone in self._trees if key in gone)
-        frontals = cond.solve(self._solution)       # the frontal variables and their sizes
-        at = 0
-        for k in cond.keys():
-            n = frontals.at(k).size
-            if k == key:
-                return _conditional_covariance(cond)[at:at + n, at:at + n]
-            at += n
-        raise KeyError(key)
+        """A carried variable's marginal covariance given everything added so far."""
+        if key in self._eliminated:
+            raise KeyError(f"{gtsam.DefaultKeyFormatter(key)} was eliminated: keep it to "
+                           "have its marginal")
+        return self.separator()[1](key)
 
-    def solve(self) -> gtsam.VectorValues:
+    def solve(self, release: bool = False) -> gtsam.VectorValues:
         """Every variable's solution: the separator's, then each chunk's conditionals
-        back-substituted, the last chunk first."""
+        back-substituted, the last chunk first; ``release``: the conditionals are dropped
+        as they are used (the separator and its marginals stay)."""
         delta = gtsam.VectorValues(self.separator()[0])
-        for tree, gone in reversed(self._trees):
+        trees = self._trees if release else list(self._trees)
+        while trees:
+            tree, gone = trees.pop()
             done: set[int] = set()
             for k in reversed(gone):
                 cond = tree[k].conditional()
@@ -130,13 +120,13 @@ class ChunkedElimination:
                 if first not in done:
                     done.add(first)
                     delta.insert(cond.solve(delta))
-        self._solution = delta
         return delta
 
 
 def _conditional_covariance(cond: gtsam.GaussianConditional) -> np.ndarray:
     """The covariance of a conditional's frontal variables given its parents, (R^T R)^-1
-    with R's rows scaled by their noise sigmas where they are not unit."""
+    with R's rows scaled by their noise sigmas where they are not unit (the last
+    conditional of a sequential elimination: the marginal of its frontals)."""
     r_inv = np.linalg.inv(cond.R())
     model = cond.get_model()
     if model is not None:
@@ -165,20 +155,24 @@ def chunk_plan(factor_keys: Iterable[Iterable[int]], chunk_keyframes: int
 
 
 def solve_linear(graph: gtsam.GaussianFactorGraph, chunk_keyframes: int,
-                 plan: tuple[list[list[int]], dict[int, int]] | None = None
+                 plan: tuple[list[list[int]], dict[int, int]] | None = None,
+                 marginal_keys: Iterable[int] = ()
                  ) -> tuple[gtsam.VectorValues, Callable[[int], np.ndarray]]:
-    """Solve a whole linearized graph chunk by chunk (QR); returns (solution, its
-    ChunkedElimination's covariance: a global variable's marginal covariance). ``plan``:
-    chunk_plan of the graph's factors, where already made (the factors of every
-    linearization of one nonlinear graph have the same keys)."""
+    """Solve a whole linearized graph chunk by chunk (QR); returns (solution, a function
+    giving the marginal covariance of a global variable or of one of ``marginal_keys``,
+    which are carried to the end for it). ``plan``: chunk_plan of the graph's factors,
+    where already made (the factors of every linearization of one nonlinear graph have the
+    same keys). The conditionals are dropped once solved: the function holds only the
+    separator."""
     if plan is None:
         plan = chunk_plan((graph.at(i).keys() for i in range(graph.size())),
                           chunk_keyframes)
     by_chunk, last = plan
+    held = set(marginal_keys) | GLOBAL_KEYS
     elim = ChunkedElimination()
     for c, idx in enumerate(by_chunk):
         part = gtsam.GaussianFactorGraph()
         for i in idx:
             part.push_back(graph.at(i))
-        elim.add(part, lambda k, c=c: k in GLOBAL_KEYS or last.get(k, c + 1) > c)
-    return elim.solve(), elim.covariance
+        elim.add(part, lambda k, c=c: k in held or last.get(k, c + 1) > c)
+    return elim.solve(release=True), elim.covariance

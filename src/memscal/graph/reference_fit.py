@@ -160,8 +160,8 @@ def reference_errors(est: gtsam.Values, m: dict) -> dict[str, np.ndarray]:
 POSTERIOR_SAMPLES = 2
 
 
-#: Information added to every variable, as a fraction of its marginal information (one
-#: variable of each kind, X, V, B, C, ..., asked of the solver), to carry a draw's linear
+#: Information added to every variable, as a fraction of its marginal information (the
+#: latest variable of each kind, X, V, B, C, ..., asked of the solver), to carry a draw's linear
 #: term (see posterior_samples): small enough to leave the posterior as it is, large
 #: enough that the term's right-hand side g / sqrt(eta) keeps the QR solve accurate (an
 #: absolute 1e-8 lost the precision of the well-determined variables).
@@ -176,10 +176,10 @@ def posterior_samples(graph: gtsam.NonlinearFactorGraph, est: gtsam.Values, cov_
     on a constrained factor's hard rows; Hessian factors, the linearized IMU factors: a
     square root of their information), so Cov(delta) = (A^T A)^-1.
     The linear term g enters as one factor per variable, ||sqrt(eta) d - g / sqrt(eta)||^2
-    (eta 1e-4 of the variable's information; cov_of(key): its covariance, the marginal of
-    a global, a keyframe variable's given its clique's separator), and the linear graph
-    is solved as the smoother solves it (memscal.graph.elimination: QR, chunk by chunk;
-    Cholesky meets indeterminate systems here)."""
+    (eta 1e-4 of the marginal information of the latest variable of its kind, cov_of(key):
+    the solve keeps those marginals), and the linear graph is solved as the smoother
+    solves it (memscal.graph.elimination: QR, chunk by chunk; Cholesky meets
+    indeterminate systems here)."""
     gfg = graph.linearize(est)
     keys = list(est.keys())
     zero = est.zeroVectors()
@@ -189,7 +189,7 @@ def posterior_samples(graph: gtsam.NonlinearFactorGraph, est: gtsam.Values, cov_
         by_kind.setdefault(gtsam.Symbol(k).chr(), []).append(k)
     scale = {}
     for ks in by_kind.values():
-        var = np.diag(cov_of(ks[len(ks) // 2]))
+        var = np.diag(cov_of(max(ks)))
         for k in ks:
             scale[k] = var
     out = []

@@ -1024,17 +1024,19 @@ class Smoother:
         return graph, values, kinds, m
 
     def _solve(self, graph, values):
-        """Optimize; returns (estimate, function giving a global variable's marginal
-        covariance). Gauss-Newton, each step a chunked QR elimination (memscal.graph.
-        elimination), until a step moves the calibration by less than GAUSS_NEWTON_SIGMA
-        of its sigmas (the start, the streaming pass's solution preintegrated anew, is
-        within a few hundredths of them)."""
+        """Optimize; returns (estimate, function giving the marginal covariance of a global
+        variable or of the last variable of each kind, _last_of_each_kind). Gauss-Newton,
+        each step a chunked QR elimination (memscal.graph.elimination), until a step moves
+        the calibration by less than GAUSS_NEWTON_SIGMA of its sigmas (the start, the
+        streaming pass's solution preintegrated anew, is within a few hundredths of
+        them)."""
+        n = self.cfg.chunk_keyframes
+        probes = _last_of_each_kind(values)
         if self.cfg.final_solver != "lm":
-            n = self.cfg.chunk_keyframes
             plan = chunk_plan((graph.at(i).keys() for i in range(graph.size())), n)
             est = values
             for _ in range(GAUSS_NEWTON_STEPS):
-                delta, cov_of = solve_linear(graph.linearize(est), n, plan)
+                delta, cov_of = solve_linear(graph.linearize(est), n, plan, probes)
                 est = est.retract(delta)
                 sigma = np.sqrt(np.diag(cov_of(fx.C_KEY)))
                 if np.max(np.abs(delta.at(fx.C_KEY)) / sigma) < GAUSS_NEWTON_SIGMA:
@@ -1048,7 +1050,7 @@ class Smoother:
         params.setLinearSolverType("MULTIFRONTAL_QR")
         est = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
 
-        return est, solve_linear(graph.linearize(est), self.cfg.chunk_keyframes)[1]
+        return est, solve_linear(graph.linearize(est), n, marginal_keys=probes)[1]
 
     def _drift_series(self, est, lins: list[tuple[int, int, _Lin]]) -> np.ndarray:
         """d(k) = (I + K^) B(k) - (b - b^) - (K - K^) u(k) - (tau - tau^) (I + K^) du(k)
@@ -1495,6 +1497,17 @@ VEHICLE_RETUNE_CHI2_PER_DIM = 1.5
 #: part of the model (a slow correlation time) may still move, but the result no longer does.
 SETTLED_SHIFT_SIGMA = 0.1
 SETTLED_SIGMA_CHANGE = 0.05
+
+
+def _last_of_each_kind(values: gtsam.Values) -> list[int]:
+    """The variable of the latest keyframe of each kind (X, V, B, S, EA, ...): those whose
+    marginals a solve keeps (the posterior draws' scale, reference_fit.posterior_samples)."""
+    last: dict[int, int] = {}
+    for key in values.keys():
+        kind = key >> 56
+        if key > last.get(kind, -1):
+            last[kind] = key
+    return list(last.values())
 
 
 def _result_change(before: tuple[np.ndarray, np.ndarray],
