@@ -29,7 +29,8 @@ def register(sub) -> None:
             "preintegration factors between keyframes tied to the reference attitude, "
             "velocity and position and to the angle/velocity increment observations, with "
             "per-keyframe bias, Gauss-Markov drift and global bias/scale/misalignment "
-            "variables; iSAM2 while the log streams in, then full relinearization. Writes "
+            "variables; eliminated chunk by chunk (QR) while the log streams in, then "
+            "relinearized fully. Writes "
             "a coefficients file (docs/coefficients.md) with sigmas, observability, "
             "identified drift models, residuals and solver information."))
     p.add_argument("log", metavar="LOG.mcap", help="calibration log")
@@ -39,7 +40,8 @@ def register(sub) -> None:
     p.add_argument("--keyframe-dt", type=float, default=1.0, metavar="S",
                    help="keyframe interval, s (default 1)")
     p.add_argument("--chunk", type=int, default=100, metavar="N",
-                   help="keyframes per iSAM2 update while streaming (default 100)")
+                   help="keyframes per chunk: the elimination step while streaming and in "
+                        "the final passes, and a partial estimate (default 100)")
     p.add_argument("--no-increments", action="store_true",
                    help="leave out the angle/velocity increment factors (Z_Theta, Z_Va)")
     att = p.add_mutually_exclusive_group()

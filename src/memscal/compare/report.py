@@ -3,7 +3,7 @@
 COMPARE.json can be rendered again later.
 
 - ``plot_estimates``: estimate histories with 3-sigma bands of the filter (every update) and
-  the smoother (iSAM2 while streaming), the user's series if any, the final values and the
+  the smoother (while streaming), the user's series if any, the final values and the
   truth, for the gyro and accelerometer biases and six K terms;
 - ``plot_ds``: free-inertial dS(t) of every coefficient set on one log-scale axis (the
   paper's figures 4-6 in one picture);
@@ -114,7 +114,7 @@ def plot_estimates(doc: dict[str, Any], out: str | os.PathLike) -> None:
         ax.set_xlabel("log time, min")
     axes[0, 0].legend(fontsize=7, loc="best")
     fig.suptitle("Estimates with 3-sigma bands: filter at every update, smoother while "
-                 "streaming (iSAM2); squares: final estimates ± 3σ at the end of the log; "
+                 "streaming; squares: final estimates ± 3σ at the end of the log; "
                  "dashed: truth", fontsize=10)
     fig.tight_layout(rect=(0, 0, 1, 0.97))
     fig.savefig(out, dpi=90)

@@ -38,8 +38,8 @@ def plot_calibration(result, log: CalibrationLog, out: str | os.PathLike,
     s = np.array([p.sigma for p in result.partials])
     tv = None if truth is None else _truth_vector(truth)
     for col, (sl, scale, unit, title) in enumerate([
-            (fx.SL_BG, DEG_H, "deg/h", "gyro bias while streaming (iSAM2)"),
-            (fx.SL_BA, MG, "mg", "accelerometer bias while streaming (iSAM2)")]):
+            (fx.SL_BG, DEG_H, "deg/h", "gyro bias while streaming"),
+            (fx.SL_BA, MG, "mg", "accelerometer bias while streaming")]):
         a = ax[0, col]
         for i, j in enumerate(range(sl.start, sl.stop)):
             color = f"C{i}"

@@ -1,5 +1,6 @@
 """The dynamic-calibration smoother: builds the graph of memscal.graph.factors from a log,
-solves it with iSAM2 chunk by chunk while the data stream in, then relinearizes fully:
+eliminates it chunk by chunk while the data stream in (memscal.graph.elimination: gtsam's
+QR elimination onto the globals and the chunk's last keyframes), then relinearizes fully:
 re-preintegrates the MEMS data with the current coefficients and solves again until the
 calibration no longer moves (so the result is exact at convergence).
 
@@ -11,7 +12,7 @@ Usage, streaming (what the service does)::
 
 or through memscal.graph.stream (``calibrate(log)``, ``calibrate_file(path)``), the one
 path every caller takes. ``solve_batch_lm`` solves the first linearization of
-the same graph with Levenberg-Marquardt, for verification against iSAM2.
+the same graph with Levenberg-Marquardt, for verification of the chunked solves.
 
 Public names: Smoother, PartialEstimate, solve_batch_lm.
 """
@@ -948,7 +949,8 @@ class Smoother:
 
     # --------------------------------------------------------------------------- solving
     def step(self, final: bool = False) -> PartialEstimate | None:
-        """Add every complete chunk of keyframes to iSAM2; returns the new partial estimate."""
+        """Eliminate every complete chunk of keyframes (memscal.graph.elimination); returns the
+        new partial estimate."""
         kf = self._keyframes(final)
         if kf is None:
             return None
@@ -1522,7 +1524,7 @@ def _result_change(before: tuple[np.ndarray, np.ndarray],
 def solve_batch_lm(log: CalibrationLog, config: SmootherConfig | None = None,
                    factory: CoefficientSet | None = None):
     """Levenberg-Marquardt on the first linearization of the same graph that the streaming
-    iSAM2 pass builds (no re-preintegration). Returns (C estimate, C covariance)."""
+    streaming pass builds (no re-preintegration). Returns (C estimate, C covariance)."""
     cfg = config or SmootherConfig()
     cal = Smoother(log.metadata, cfg, factory)
     cal.add(log.mems, log.reference, log.reference_imu if cfg.use_increments else None)

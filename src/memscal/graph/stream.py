@@ -24,7 +24,7 @@ from memscal.graph.smoother import Smoother
 from memscal.io.records import CalibrationLog, LogMetadata
 from memscal.noise.auto import MAX_SCAN_S, fill_missing_noise, identify_noise, needs_noise
 
-#: MEMS batches between two iSAM2 steps (a batch of the log writer is ~5 s at 200 Hz).
+#: MEMS batches between two solver steps (a batch of the log writer is ~5 s at 200 Hz).
 STEP_EVERY_BATCHES = 20
 
 
@@ -32,7 +32,7 @@ def _run(meta: LogMetadata, batches: Iterable[tuple[str, object]], cfg: Smoother
          factory: CoefficientSet | None, progress, expected_end_s: float | None,
          counts: dict[str, int] | None = None, noise: dict | None = None, head=None):
     """Feed ("mems" | "reference" | "reference_imu", record) batches to a Smoother;
-    ("step", None) adds the complete chunks to iSAM2. ``noise``: identified from the log
+    ("step", None) eliminates the complete chunks. ``noise``: identified from the log
     (memscal.noise.auto), filling what the prior lacks; ``head()``: the log's first MEMS
     samples and reference solution (the coarse stage of a broad prior, memscal.graph.
     coarse)."""
