@@ -565,8 +565,9 @@ class Smoother:
         gap_dt = increments.GAP_FACTOR * self._stream_spacing("mems", sp.time_s)
         ends = sp.time_s[rel]
         first = max(sp.dt_s[0], 1e-9)
-        w_ends = increments.rate_at(sp.time_s, dth, first, ends, 0.01, gap_dt)
-        f_ends = increments.rate_at(sp.time_s, dv, first, ends, 0.01, gap_dt)
+        rates = increments.rate_at(sp.time_s, np.hstack([dth, dv]), first, ends, 0.01,
+                                   gap_dt)          # both triads in one pass over the block
+        w_ends, f_ends = rates[:, :3], rates[:, 3:]
         th_s, v_s, p_s, dt_s = interval_subdeltas(dth - we_b * dt[:, None],
                                                   dv - ac_b * dt[:, None], dt, rel, n_sub)
         phi, dvel, dpos, dtime = th_s[:, -1], v_s[:, -1], p_s[:, -1], dt_s.sum(axis=1)
@@ -1083,10 +1084,10 @@ class Smoother:
         kf = self.kf
         refk = self._static(kf, 0, kf.size - 1)["ref"]
         eps = np.zeros((kf.size, 3))
-        for k in range(kf.size):
-            if est.exists(fx.X(k)):
-                r = est.atPose3(fx.X(k)).rotation().matrix()
-                eps[k] = gtsam.Rot3.Logmap(gtsam.Rot3(refk.rot_be[k] @ r.T))
+        ks = np.array([k for k in range(kf.size) if est.exists(fx.X(k))], int)
+        if ks.size:
+            r = np.array([est.atPose3(fx.X(int(k))).rotation().matrix() for k in ks])
+            eps[ks] = transform.dcm_to_rotvec(refk.rot_be[ks] @ np.swapaxes(r, -1, -2))
         return problem.AttitudeErrors(kf.time_s.copy(),
                                       np.einsum("kji,kj->ki", refk.c_ne, eps))
 
