@@ -10,10 +10,11 @@ graph on the separator, which gives the globals' exact marginals (everything els
 eliminated from it). The arithmetic is the batch solve's in another order: the solution
 equals a whole-graph QR solve to round-off.
 
-Memory: the conditionals (~35 kB per keyframe in gtsam's cliques) and one chunk's factors,
-not iSAM2's tree with its cached separator factors (~180 kB per keyframe with the globals
-in every clique); time: one partial elimination per chunk instead of an iSAM2 update,
-about 0.15 ms per keyframe.
+Memory: the conditionals, copied out at their own size (R and S, ~15 x 61 numbers, 7 kB
+per keyframe; gtsam's QR conditionals keep the whole eliminated block, ~35 kB), and one
+chunk's factors, not iSAM2's tree with its cached separator factors (~180 kB per keyframe
+with the globals in every clique); time: one partial elimination per chunk instead of an
+iSAM2 update, about 0.15 ms per keyframe.
 
 Public names: ChunkedElimination, chunk_plan, keyframe_of, solve_linear, GLOBAL_KEYS.
 """
@@ -46,7 +47,8 @@ class ChunkedElimination:
 
     def __init__(self):
         self.carried = gtsam.GaussianFactorGraph()
-        self._trees: list[tuple[gtsam.GaussianBayesTree, list[int]]] = []
+        self._chunks: list[list[_Clique]] = []      # each chunk's cliques, root first
+        self._size_of_kind: dict[int, int] = {}     # Symbol letter -> variable size
         self._eliminated: set[int] = set()
         self._separator: tuple | None = None
 
@@ -72,9 +74,9 @@ class ChunkedElimination:
         for k in gone:
             ordering.push_back(k)
         tree, self.carried = graph.eliminatePartialMultifrontal(ordering, gtsam.EliminateQR)
-        self._trees.append((tree, gone))
         self._eliminated.update(gone)
         self._separator = None
+        self._chunks.append(self._compact(tree, gone))
 
     def separator(self) -> tuple[gtsam.VectorValues, Callable[[int], np.ndarray]]:
         """The carried variables' solution given everything added so far, and a function
@@ -105,22 +107,102 @@ class ChunkedElimination:
                            "have its marginal")
         return self.separator()[1](key)
 
+    def _compact(self, tree: gtsam.GaussianBayesTree, gone: list[int]) -> list[_Clique]:
+        """A chunk's cliques (the tree's frontals ``gone``, in elimination order), root
+        first, copied out of gtsam. A variable's size is its kind's (the Symbol letter:
+        every X is 6, every V 3, ...), learnt from the first clique that has one by
+        solving it given the separator; R's rows and S's columns check the sizes."""
+        out: list[_Clique] = []
+        done: set[int] = set()
+        for k in reversed(gone):
+            cond = tree[k].conditional()
+            first = cond.firstFrontalKey()
+            if first in done:
+                continue
+            done.add(first)
+            keys = list(cond.keys())
+            r, sm = np.array(cond.R()), np.array(cond.S())
+            sizes = self._sizes(keys, r.shape[0], sm.shape[1])
+            if sizes is None:
+                self._learn_sizes(cond, keys)
+                sizes = self._sizes(keys, r.shape[0], sm.shape[1])
+                if sizes is None:
+                    raise MemscalError("internal error: the sizes of a clique's variables "
+                                       f"do not add up ({gtsam.DefaultKeyFormatter(first)})")
+            n, offsets = sizes
+            out.append(_Clique(keys[:n], offsets, keys[n:], r, sm, np.array(cond.d())))
+        return out
+
+    def _learn_sizes(self, cond: gtsam.GaussianConditional, keys: list[int]) -> None:
+        """The sizes of a clique's kinds, from solving it: its parents are of kinds already
+        known (zeros of that size) or carried (the separator's solution)."""
+        size = self._size_of_kind
+        given = gtsam.VectorValues()
+        sep = None
+        frontals = set()
+        for k in keys:
+            if (k >> 56) in size:
+                continue
+            if sep is None:
+                sep = self.separator()[0]
+            if sep.exists(k):
+                size[k >> 56] = sep.at(k).size
+            else:
+                frontals.add(k)
+        for k in keys:
+            if k not in frontals and k != cond.firstFrontalKey():
+                given.insert(k, np.zeros(size[k >> 56]))
+        solved = cond.solve(given)
+        for k in keys:
+            if solved.exists(k):
+                size[k >> 56] = solved.at(k).size
+
+    def _sizes(self, keys: list[int], rows: int, cols: int):
+        """(number of frontals, their offsets) of a clique with R of ``rows`` and S of
+        ``cols``, from the sizes of its kinds; None where a kind is not known yet or the
+        sizes do not add up."""
+        size = self._size_of_kind
+        if any((k >> 56) not in size for k in keys):
+            return None
+        offsets = [0]
+        for k in keys:
+            if offsets[-1] == rows:
+                break
+            offsets.append(offsets[-1] + size[k >> 56])
+        n = len(offsets) - 1
+        if offsets[-1] != rows or sum(size[k >> 56] for k in keys[n:]) != cols:
+            return None
+        return n, offsets
+
     def solve(self, release: bool = False) -> gtsam.VectorValues:
         """Every variable's solution: the separator's, then each chunk's conditionals
         back-substituted, the last chunk first; ``release``: the conditionals are dropped
         as they are used (the separator and its marginals stay)."""
-        delta = gtsam.VectorValues(self.separator()[0])
-        trees = self._trees if release else list(self._trees)
-        while trees:
-            tree, gone = trees.pop()
-            done: set[int] = set()
-            for k in reversed(gone):
-                cond = tree[k].conditional()
-                first = cond.firstFrontalKey()
-                if first not in done:
-                    done.add(first)
-                    delta.insert(cond.solve(delta))
-        return delta
+        given = self.separator()[0]
+        x = {k: given.at(k) for k in self.carried.keyVector()}
+        chunks = self._chunks if release else list(self._chunks)
+        while chunks:
+            for c in chunks.pop():
+                parents = [x[k] for k in c.parents]
+                rhs = c.d - c.s @ np.concatenate(parents) if parents else c.d
+                sol = np.linalg.solve(c.r, rhs)      # R is upper triangular: no pivoting
+                for k, a, b in zip(c.frontals, c.offsets[:-1], c.offsets[1:], strict=True):
+                    x[k] = sol[a:b]
+        out = gtsam.VectorValues()
+        for k, v in x.items():
+            out.insert(k, v)
+        return out
+
+
+class _Clique:
+    """One clique's conditional R x_f = d - S x_p, at its own size (gtsam's QR conditional
+    keeps a view into the whole block it was eliminated from, 4-5 times as large)."""
+
+    __slots__ = ("d", "frontals", "offsets", "parents", "r", "s")
+
+    def __init__(self, frontals, offsets, parents, r, s, d):
+        self.frontals, self.offsets, self.parents = frontals, offsets, parents
+        self.r, self.s, self.d = r, s, d
 
 
 def _conditional_covariance(cond: gtsam.GaussianConditional) -> np.ndarray:
