@@ -236,16 +236,17 @@ def chunk_plan(factor_keys: Iterable[Iterable[int]], chunk_keyframes: int
     return by_chunk, last
 
 
-def solve_linear(graph: gtsam.GaussianFactorGraph, chunk_keyframes: int,
+def solve_linear(graph, chunk_keyframes: int,
                  plan: tuple[list[list[int]], dict[int, int]] | None = None,
-                 marginal_keys: Iterable[int] = ()
+                 marginal_keys: Iterable[int] = (), values: gtsam.Values | None = None
                  ) -> tuple[gtsam.VectorValues, Callable[[int], np.ndarray]]:
-    """Solve a whole linearized graph chunk by chunk (QR); returns (solution, a function
-    giving the marginal covariance of a global variable or of one of ``marginal_keys``,
-    which are carried to the end for it). ``plan``: chunk_plan of the graph's factors,
-    where already made (the factors of every linearization of one nonlinear graph have the
-    same keys). The conditionals are dropped once solved: the function holds only the
-    separator."""
+    """Solve a linear graph chunk by chunk (QR): a GaussianFactorGraph, or with ``values``
+    a NonlinearFactorGraph linearized there one chunk at a time (the whole linearization
+    is never held). Returns (solution, a function giving the marginal covariance of a
+    global variable or of one of ``marginal_keys``, which are carried to the end for it).
+    ``plan``: chunk_plan of the graph's factors, where already made (every linearization
+    of one nonlinear graph has the same keys). The conditionals are dropped once solved:
+    the function holds only the separator."""
     if plan is None:
         plan = chunk_plan((graph.at(i).keys() for i in range(graph.size())),
                           chunk_keyframes)
@@ -253,8 +254,9 @@ def solve_linear(graph: gtsam.GaussianFactorGraph, chunk_keyframes: int,
     held = set(marginal_keys) | GLOBAL_KEYS
     elim = ChunkedElimination()
     for c, idx in enumerate(by_chunk):
-        part = gtsam.GaussianFactorGraph()
+        part = gtsam.GaussianFactorGraph() if values is None else gtsam.NonlinearFactorGraph()
         for i in idx:
             part.push_back(graph.at(i))
-        elim.add(part, lambda k, c=c: k in held or last.get(k, c + 1) > c)
+        elim.add(part if values is None else part.linearize(values),
+                 lambda k, c=c: k in held or last.get(k, c + 1) > c)
     return elim.solve(release=True), elim.covariance

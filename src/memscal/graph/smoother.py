@@ -432,7 +432,9 @@ class Smoother:
     def _split(self, st: dict, key: tuple[int, int], tau: float) -> dict:
         """The MEMS samples, their stamps moved by the time offset ``tau`` (s), split at the
         keyframe instants (memscal.nav.increments), with the Earth terms per sample in the
-        reference's body axes. The latest per chunk is kept (each pass moves tau)."""
+        reference's body axes. Kept for the next pass only where the time offset is held
+        (an estimated one moves with every pass, and the kept splits would be a second copy
+        of the MEMS stream, ~55 MB per hour at 200 Hz, that no pass reads)."""
         got = self._split_cache.get(key)
         if got is not None and got["tau"] == tau:
             return got
@@ -448,7 +450,8 @@ class Smoother:
         split = increments.split_at(mems.time_s[a:b] + tau, mems.dtheta_rad[a:b],
                                     mems.dvel_m_s[a:b], first_dt, st["times"], gap_dt)
         out = {"tau": tau, "split": split, "mems_ok": ~split.interval_has_gap()}
-        self._split_cache[key] = out
+        if not self.cfg.estimate_time_offset:
+            self._split_cache[key] = out
         return out
 
     def _bridged_reference(self, times: np.ndarray) -> ReferenceNav:
@@ -1039,7 +1042,7 @@ class Smoother:
             plan = chunk_plan((graph.at(i).keys() for i in range(graph.size())), n)
             est = values
             for _ in range(GAUSS_NEWTON_STEPS):
-                delta, cov_of = solve_linear(graph.linearize(est), n, plan, probes)
+                delta, cov_of = solve_linear(graph, n, plan, probes, values=est)
                 est = est.retract(delta)
                 sigma = np.sqrt(np.diag(cov_of(fx.C_KEY)))
                 if np.max(np.abs(delta.at(fx.C_KEY)) / sigma) < GAUSS_NEWTON_SIGMA:
@@ -1053,7 +1056,7 @@ class Smoother:
         params.setLinearSolverType("MULTIFRONTAL_QR")
         est = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
 
-        return est, solve_linear(graph.linearize(est), n, marginal_keys=probes)[1]
+        return est, solve_linear(graph, n, marginal_keys=probes, values=est)[1]
 
     def _drift_series(self, est, lins: list[tuple[int, int, _Lin]]) -> np.ndarray:
         """d(k) = (I + K^) B(k) - (b - b^) - (K - K^) u(k) - (tau - tau^) (I + K^) du(k)

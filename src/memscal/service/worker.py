@@ -33,7 +33,7 @@ from memscal.errors import MemscalError
 
 #: A worker holding more memory than this after a job exits (a fresh one starts): small jobs
 #: reuse a warm process (imports take ~0.8 s), a long log's memory is given back (the
-#: smoother peaks at ~0.7 GB for an hour of driving, ~1.9 GB for four).
+#: smoother peaks at ~0.5 GB for an hour of driving, ~1.15 GB for four).
 #: The service sets it per job (``recycle_rss_bytes``, configuration worker_recycle_mb).
 RECYCLE_RSS_BYTES = 800 << 20
 
