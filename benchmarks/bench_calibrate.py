@@ -19,15 +19,20 @@ import sys
 import tempfile
 from pathlib import Path
 
+# Peak RSS is the process's own VmHWM: getrusage's ru_maxrss of a process started from a
+# large parent (this one, holding the simulated drive) carries the parent's resident size
+# over the exec (Linux folds the old address space's high-water mark into it), which made
+# the 1-h and 4-h peaks read 0.64 and 1.67 GB for runs that peaked at 0.48 and 1.14 GB.
 CHILD = r"""
-import json, resource, sys, time
+import json, sys, time
 from memscal.cli.main import main
 t0 = time.perf_counter()
 rc = main(["calibrate", sys.argv[1], "--out", sys.argv[2], "--quiet"])
 wall = time.perf_counter() - t0
 doc = json.load(open(sys.argv[2]))
+hwm = [ln for ln in open("/proc/self/status") if ln.startswith("VmHWM:")][0]
 print("BENCH " + json.dumps({"rc": rc, "wall_s": wall,
-      "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+      "peak_rss_mb": int(hwm.split()[1]) / 1024,
       "timings_s": doc["report"]["solver"]["timings_s"],
       "keyframes": doc["report"]["solver"]["keyframes"],
       "outer_iterations": len(doc["report"]["solver"]["outer_iterations"])}))
