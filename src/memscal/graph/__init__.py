@@ -2,7 +2,7 @@
 to reference attitude, velocity, position and increment factors, with bias, Gauss-Markov
 drift and calibration (bias, scale-factor and misalignment) variables, solved by gtsam's QR
 elimination chunk by chunk (elimination: the square-root smoothing iSAM2 is built on, with
-~35 kB of conditionals per keyframe instead of iSAM2's ~180 kB tree).
+~7 kB of conditionals per keyframe instead of iSAM2's ~180 kB tree).
 
 Modules: config (SmootherConfig), elimination (ChunkedElimination, solve_linear), problem
 (log -> keyframes and reference in ECEF), factors (the native gtsam factors), prior (factory

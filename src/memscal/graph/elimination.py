@@ -14,7 +14,7 @@ Memory: the conditionals, copied out at their own size (R and S, ~15 x 61 number
 per keyframe; gtsam's QR conditionals keep the whole eliminated block, ~35 kB), and one
 chunk's factors, not iSAM2's tree with its cached separator factors (~180 kB per keyframe
 with the globals in every clique); time: one partial elimination per chunk instead of an
-iSAM2 update, about 0.15 ms per keyframe.
+iSAM2 update, about 0.2 ms per keyframe.
 
 Public names: ChunkedElimination, chunk_plan, keyframe_of, solve_linear, GLOBAL_KEYS.
 """
