@@ -139,7 +139,7 @@ class ChunkedElimination:
         size = self._size_of_kind
         given = gtsam.VectorValues()
         sep = None
-        frontals = set()
+        unknown = set()          # frontals of a kind not seen yet
         for k in keys:
             if (k >> 56) in size:
                 continue
@@ -148,9 +148,9 @@ class ChunkedElimination:
             if sep.exists(k):
                 size[k >> 56] = sep.at(k).size
             else:
-                frontals.add(k)
+                unknown.add(k)
         for k in keys:
-            if k not in frontals and k != cond.firstFrontalKey():
+            if k not in unknown:
                 given.insert(k, np.zeros(size[k >> 56]))
         solved = cond.solve(given)
         for k in keys:

@@ -1405,7 +1405,7 @@ class Smoother:
         if self.elim is None or self.kf is None:
             raise MemscalError("not enough overlapping MEMS and reference data to calibrate")
         t0 = time.perf_counter()
-        est = self.theta.retract(self.elim.solve())
+        est = self.theta.retract(self.elim.solve(release=True))
         n_int = self.kf.size - 1
         drift = self._drift_series(est, self._chunk_lins)
         history = []
