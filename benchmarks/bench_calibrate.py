@@ -19,20 +19,18 @@ import sys
 import tempfile
 from pathlib import Path
 
-# Peak RSS is the process's own VmHWM: getrusage's ru_maxrss of a process started from a
-# large parent (this one, holding the simulated drive) carries the parent's resident size
-# over the exec (Linux folds the old address space's high-water mark into it), which made
-# the 1-h and 4-h peaks read 0.64 and 1.67 GB for runs that peaked at 0.48 and 1.14 GB.
+# Peak RSS is the child's own (memscal.resources.peak_rss_mb): ru_maxrss carried this
+# parent's resident size, the simulated drive, over the exec, and read 0.64 and 1.67 GB for
+# 1-h and 4-h runs that peaked at 0.48 and 1.14 GB.
 CHILD = r"""
 import json, sys, time
 from memscal.cli.main import main
+from memscal.resources import peak_rss_mb
 t0 = time.perf_counter()
 rc = main(["calibrate", sys.argv[1], "--out", sys.argv[2], "--quiet"])
 wall = time.perf_counter() - t0
 doc = json.load(open(sys.argv[2]))
-hwm = [ln for ln in open("/proc/self/status") if ln.startswith("VmHWM:")][0]
-print("BENCH " + json.dumps({"rc": rc, "wall_s": wall,
-      "peak_rss_mb": int(hwm.split()[1]) / 1024,
+print("BENCH " + json.dumps({"rc": rc, "wall_s": wall, "peak_rss_mb": peak_rss_mb(),
       "timings_s": doc["report"]["solver"]["timings_s"],
       "keyframes": doc["report"]["solver"]["keyframes"],
       "outer_iterations": len(doc["report"]["solver"]["outer_iterations"])}))

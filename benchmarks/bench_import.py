@@ -30,13 +30,16 @@ from memscal.importers.ros2 import export_ros2
 from memscal.io.reader import read_log
 from memscal.sim.drive import SimConfig, simulate
 
+# the child's own peak (memscal.resources): ru_maxrss would carry this parent's, which holds
+# the simulated drive, over the exec
 _CHILD = r"""
-import json, resource, sys, time
+import json, sys, time
 from memscal.cli.main import main
+from memscal.resources import peak_rss_mb
 t0 = time.perf_counter()
 code = main(sys.argv[1:])
 print(json.dumps({"code": code, "seconds": time.perf_counter() - t0,
-                  "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+                  "peak_rss_mb": peak_rss_mb()}))
 """
 
 

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import subprocess
 import sys
 import tempfile
@@ -37,6 +36,7 @@ from memscal.io.records import (
 )
 from memscal.io.validate import analyze_file
 from memscal.io.writer import write_log
+from memscal.resources import peak_rss_mb
 
 TARGET_S_PER_HOUR = 2.0
 T0 = 1.4e9  # GPS seconds
@@ -90,22 +90,10 @@ def _differences(a: CalibrationLog, b: CalibrationLog) -> list[str]:
     return bad
 
 
-def _rss_mb() -> float:
-    """Peak resident memory of this process, MB. VmHWM where /proc has it: ru_maxrss keeps
-    the parent's peak across fork and exec, which would hide the reader's own."""
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: kB
-
-
 def _read_only(path: str) -> None:
     t = time.perf_counter()
     log = read_log(path)
-    print(json.dumps({"read_s": time.perf_counter() - t, "peak_rss_mb": _rss_mb(),
+    print(json.dumps({"read_s": time.perf_counter() - t, "peak_rss_mb": peak_rss_mb(),
                       "samples": len(log.mems)}))
 
 
@@ -122,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     t = time.perf_counter()
     log = synthetic_log(args.hours)
     gen_s = time.perf_counter() - t
-    rss_data = _rss_mb()
+    rss_data = peak_rss_mb()
     with tempfile.TemporaryDirectory() as tmp:
         folder = args.out or Path(tmp)
         folder.mkdir(parents=True, exist_ok=True)
@@ -159,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"analyze_file  {validate_s:6.2f} s   ({len(report.findings)} findings, exit code "
           f"{report.exit_code})")
     print(f"file size     {size / 1e6:6.1f} MB  ({100 * size / 1e6 / raw_mb:.0f} % of the arrays)")
-    print(f"peak RSS      {_rss_mb():6.0f} MB  (benchmark process; {rss_data:.0f} MB after "
+    print(f"peak RSS      {peak_rss_mb():6.0f} MB  (benchmark process; {rss_data:.0f} MB after "
           f"generating the arrays); reader alone in a fresh process {fresh['peak_rss_mb']:.0f} MB")
     print(f"bit-identical {'yes' if not bad else 'NO'}")
     for p in problems:

@@ -30,6 +30,7 @@ import traceback
 from pathlib import Path
 
 from memscal.errors import MemscalError
+from memscal.resources import rss_bytes
 
 #: A worker holding more memory than this after a job exits (a fresh one starts): small jobs
 #: reuse a warm process (imports take ~0.8 s), a long log's memory is given back (the
@@ -144,14 +145,6 @@ def _run_reporting(spec: dict) -> dict:
         return {"error": f"internal error in the worker: {type(exc).__name__}: {exc}"}
 
 
-def _rss_bytes() -> int:
-    try:
-        with open("/proc/self/statm") as fh:
-            return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
-    except OSError:
-        return 0
-
-
 #: Nice value of workers with priority "nice".
 WORKER_NICE = 10
 _PR_SET_PDEATHSIG = 1
@@ -208,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
                     spec = json.loads(line)
                     msg = _run_reporting(spec)
                     # "recycle": this worker exits now; the service gives it no next job
-                    msg["recycle"] = _rss_bytes() > spec.get("recycle_rss_bytes",
+                    msg["recycle"] = rss_bytes() > spec.get("recycle_rss_bytes",
                                                              RECYCLE_RSS_BYTES)
                     _emit(msg)
                     if msg["recycle"]:

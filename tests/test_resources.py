@@ -1,0 +1,28 @@
+"""memscal.resources: the peak is this process's own, also when a large parent started it
+(what the benchmarks' children report)."""
+
+import subprocess
+import sys
+
+import numpy as np
+
+from memscal.resources import peak_rss_mb, rss_bytes
+
+
+def test_the_peak_follows_what_this_process_touches():
+    block = np.ones(80 * 2**20 // 8)           # 80 MB, every page written
+    now_mb = rss_bytes() / 2**20
+    assert now_mb >= 70
+    assert peak_rss_mb() >= now_mb
+    del block
+
+
+def test_a_child_of_a_large_parent_reports_its_own_peak():
+    """The parent holds 400 MB: the child's peak is its own interpreter's (getrusage's
+    ru_maxrss of such a child carries the parent's resident size over the exec)."""
+    held = np.ones(400 * 2**20 // 8)
+    out = subprocess.run([sys.executable, "-c",
+                          "from memscal.resources import peak_rss_mb; print(peak_rss_mb())"],
+                         capture_output=True, text=True, check=True)
+    assert float(out.stdout) < 150.0
+    assert held[-1] == 1.0
