@@ -143,9 +143,13 @@ def test_streaming_elimination_and_batch_lm_reach_the_same_optimum(short_drive):
 
 
 def test_final_solvers_agree_and_relinearization_converges(short_drive, short_result):
+    """The chunked QR solves (streaming and final, the default) against Levenberg-Marquardt
+    on the whole graph held at once: coefficients within 1e-3 sigma, sigmas within 1e-4
+    (issue 14 asks 0.01 sigma of the bounded-memory path)."""
     other = calibrate(short_drive.log, SmootherConfig(final_solver="lm"))
     assert np.max(np.abs(other.calibration - short_result.calibration)
                   / short_result.sigma) < 1e-3
+    np.testing.assert_allclose(other.sigma, short_result.sigma, rtol=1e-4)
     history = short_result.report["solver"]["outer_iterations"]
     assert history[-1]["max_move_sigma"] < SmootherConfig().convergence_sigma
 
