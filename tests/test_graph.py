@@ -152,6 +152,9 @@ def test_final_solvers_agree_and_relinearization_converges(short_drive, short_re
     np.testing.assert_allclose(other.sigma, short_result.sigma, rtol=1e-4)
     history = short_result.report["solver"]["outer_iterations"]
     assert history[-1]["max_move_sigma"] < SmootherConfig().convergence_sigma
+    steps = history[-1]["gauss_newton_steps_sigma"]     # the last step moved C < 0.1 sigma
+    assert 1 <= len(steps) and steps[-1] < 0.1
+    assert other.report["solver"]["outer_iterations"][-1]["gauss_newton_steps_sigma"] is None
 
 
 def test_reference_attitude_is_left_out_when_its_imu_is_in_the_graph(short_result):

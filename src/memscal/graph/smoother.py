@@ -306,6 +306,7 @@ class Smoother:
         self.rejected: dict[int, dict] = {}
         self._reference_factor_kf: dict[int, int] = {}
         self.nhc_scale = 1.0           # the vehicle constraints' sigma scale (_tune_vehicle)
+        self.gauss_newton: list[float] = []   # the last final solve's steps (_solve)
 
     def start_from_coarse(self, coarse: dict | None) -> None:
         """Linearize the first chunks at the coarse-stage biases (memscal.graph.coarse)
@@ -1041,11 +1042,13 @@ class Smoother:
         if self.cfg.final_solver != "lm":
             plan = chunk_plan((graph.at(i).keys() for i in range(graph.size())), n)
             est = values
+            self.gauss_newton = []        # each step's move of C, in its sigmas (history)
             for _ in range(GAUSS_NEWTON_STEPS):
                 delta, cov_of = solve_linear(graph, n, plan, probes, values=est)
                 est = est.retract(delta)
                 sigma = np.sqrt(np.diag(cov_of(fx.C_KEY)))
-                if np.max(np.abs(delta.at(fx.C_KEY)) / sigma) < GAUSS_NEWTON_SIGMA:
+                self.gauss_newton.append(float(np.max(np.abs(delta.at(fx.C_KEY)) / sigma)))
+                if self.gauss_newton[-1] < GAUSS_NEWTON_SIGMA:
                     break
             return est, cov_of
         params = gtsam.LevenbergMarquardtParams()
@@ -1336,7 +1339,10 @@ class Smoother:
             c = est.atVector(fx.C_KEY)
             moved = float(np.max(np.abs(c - c_lin) / np.maximum(sigma, 1e-300)))
             history.append({"iteration": len(history) + 1, "reference_round": rnd,
-                            "max_move_sigma": moved, "error": graph.error(est)})
+                            "max_move_sigma": moved, "error": graph.error(est),
+                            "gauss_newton_steps_sigma": (list(self.gauss_newton) if
+                                                         self.cfg.final_solver != "lm"
+                                                         else None)})
             self.progress("relinearizing",
                           min(0.99, 0.8 + 0.2 * len(history) /
                               (self.cfg.outer_iterations * (1 + self.cfg.adapt_rounds))),
