@@ -152,8 +152,13 @@ def test_final_solvers_agree_and_relinearization_converges(short_drive, short_re
     np.testing.assert_allclose(other.sigma, short_result.sigma, rtol=1e-4)
     history = short_result.report["solver"]["outer_iterations"]
     assert history[-1]["max_move_sigma"] < SmootherConfig().convergence_sigma
-    steps = history[-1]["gauss_newton_steps_sigma"]     # the last step moved C < 0.1 sigma
-    assert 1 <= len(steps) and steps[-1] < 0.1
+    # the recorded Gauss-Newton steps: one from the streaming solution on this drive, and
+    # it is the pass's own move of C (max_move_sigma, measured from the linearization
+    # point in the streaming sigmas, which the final ones differ from by ~1e-3)
+    first = history[0]
+    assert len(first["gauss_newton_steps_sigma"]) == 1
+    assert first["gauss_newton_steps_sigma"][0] == pytest.approx(first["max_move_sigma"],
+                                                                 rel=0.05)
     assert other.report["solver"]["outer_iterations"][-1]["gauss_newton_steps_sigma"] is None
 
 

@@ -67,9 +67,9 @@ def register(sub) -> None:
     add_tuning_options(p)
     p.add_argument("--solver", choices=("qr", "lm"), default="qr",
                    help="solver of the final relinearization passes: qr (default; Gauss-"
-                        "Newton, each step a QR elimination chunk by chunk, memory bounded "
-                        "by the chunk) or lm (Levenberg-Marquardt on the whole graph, for "
-                        "verification)")
+                        "Newton, each step a QR elimination chunk by chunk, one chunk's "
+                        "linearization held at a time) or lm (Levenberg-Marquardt on the "
+                        "whole graph, for verification)")
     add_truth_option(p)
     p.add_argument("--report", metavar="OUT.png",
                    help="plot: estimates with 3-sigma while streaming, drift series, dS")

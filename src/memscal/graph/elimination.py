@@ -16,7 +16,8 @@ chunk's factors, not iSAM2's tree with its cached separator factors (~180 kB per
 with the globals in every clique); time: one partial elimination per chunk instead of an
 iSAM2 update, about 0.2 ms per keyframe.
 
-Public names: ChunkedElimination, chunk_plan, keyframe_of, solve_linear, GLOBAL_KEYS.
+Public names: ChunkedElimination, chunk_plan, keyframe_of, kind_of, solve_linear,
+GLOBAL_KEYS.
 """
 
 from __future__ import annotations
@@ -37,6 +38,11 @@ _INDEX_MASK = (1 << 56) - 1      # a gtsam Symbol: character in the top byte, in
 def keyframe_of(key: int) -> int | None:
     """The keyframe index of a variable (gtsam Symbol index), None for a global one."""
     return None if key in GLOBAL_KEYS else key & _INDEX_MASK
+
+
+def kind_of(key: int) -> int:
+    """The kind of a variable: its gtsam Symbol letter (X, V, B, ... as a character code)."""
+    return key >> 56
 
 
 class ChunkedElimination:
@@ -141,36 +147,36 @@ class ChunkedElimination:
         sep = None
         unknown = set()          # frontals of a kind not seen yet
         for k in keys:
-            if (k >> 56) in size:
+            if kind_of(k) in size:
                 continue
             if sep is None:
                 sep = self.separator()[0]
             if sep.exists(k):
-                size[k >> 56] = sep.at(k).size
+                size[kind_of(k)] = sep.at(k).size
             else:
                 unknown.add(k)
         for k in keys:
             if k not in unknown:
-                given.insert(k, np.zeros(size[k >> 56]))
+                given.insert(k, np.zeros(size[kind_of(k)]))
         solved = cond.solve(given)
         for k in keys:
             if solved.exists(k):
-                size[k >> 56] = solved.at(k).size
+                size[kind_of(k)] = solved.at(k).size
 
     def _sizes(self, keys: list[int], rows: int, cols: int):
         """(number of frontals, their offsets) of a clique with R of ``rows`` and S of
         ``cols``, from the sizes of its kinds; None where a kind is not known yet or the
         sizes do not add up."""
         size = self._size_of_kind
-        if any((k >> 56) not in size for k in keys):
+        if any(kind_of(k) not in size for k in keys):
             return None
         offsets = [0]
         for k in keys:
             if offsets[-1] == rows:
                 break
-            offsets.append(offsets[-1] + size[k >> 56])
+            offsets.append(offsets[-1] + size[kind_of(k)])
         n = len(offsets) - 1
-        if offsets[-1] != rows or sum(size[k >> 56] for k in keys[n:]) != cols:
+        if offsets[-1] != rows or sum(size[kind_of(k)] for k in keys[n:]) != cols:
             return None
         return n, offsets
 
@@ -225,7 +231,7 @@ def chunk_plan(factor_keys: Iterable[Iterable[int]], chunk_keyframes: int
     last: dict[int, int] = {}
     for keys in factor_keys:
         local = [k for k in keys if k not in GLOBAL_KEYS]
-        c = max(k & _INDEX_MASK for k in local) // chunk_keyframes if local else 0
+        c = max(map(keyframe_of, local)) // chunk_keyframes if local else 0
         chunk_of.append(c)
         for k in local:
             if last.get(k, -1) < c:

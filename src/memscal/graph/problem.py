@@ -268,8 +268,8 @@ def earth_terms_in_body(ref: ReferenceNav, meta: LogMetadata, mems_time_s: np.nd
 
 
 def reference_imu_for_mems(ref_imu: ImuSamples, ref: ReferenceNav, meta: LogMetadata,
-                           kf_time_s: np.ndarray, att_err: AttitudeErrors | None = None,
-                           spacing_s: float | None = None):
+                           kf_time_s: np.ndarray, att_err: AttitudeErrors | None,
+                           spacing_s: float):
     """The reference IMU's samples between keyframes kf_time_s, split at the keyframe
     instants (memscal.nav.increments: each interval holds exactly its own motion, whatever
     the phase of the two streams), as the MEMS sensor would see them if it were perfect:
@@ -278,12 +278,11 @@ def reference_imu_for_mems(ref_imu: ImuSamples, ref: ReferenceNav, meta: LogMeta
     data. Returns (dtheta, dvel, dt, idx, ok): increments (n, 3), sample lengths (n,), the
     sample index of each keyframe (sample 0 is only the coning 'previous sample'), and per
     interval whether the reference IMU covers it without a gap. ``spacing_s``: the stream's
-    median spacing where known (a streamed log's chunks pass it rather than take the median
-    of the whole stream each time)."""
-    spacing = increments.sample_spacing(ref_imu.time_s) if spacing_s is None else spacing_s
-    first_dt = 1.0 / meta.reference_imu_rate_hz if meta.reference_imu_rate_hz else spacing
+    median spacing (measured once: each chunk of a streamed log taking the median of the
+    whole stream made the cost quadratic in its length)."""
+    first_dt = 1.0 / meta.reference_imu_rate_hz if meta.reference_imu_rate_hz else spacing_s
     sp = increments.split_at(ref_imu.time_s, ref_imu.dtheta_rad, ref_imu.dvel_m_s, first_dt,
-                             kf_time_s, increments.GAP_FACTOR * spacing)
+                             kf_time_s, increments.GAP_FACTOR * spacing_s)
     t, dth, dv, dt = sp.time_s, sp.dtheta_rad, sp.dvel_m_s.copy(), sp.dt_s
     arm = np.asarray(meta.lever_arm_m, float)
     if np.any(arm != 0.0):

@@ -32,7 +32,13 @@ from memscal.graph import drift_fit, groups, problem, reference_fit
 from memscal.graph import factors as fx
 from memscal.graph._kernels import interval_subdeltas, matrix_error_sensitivities
 from memscal.graph.config import SmootherConfig
-from memscal.graph.elimination import ChunkedElimination, chunk_plan, keyframe_of, solve_linear
+from memscal.graph.elimination import (
+    ChunkedElimination,
+    chunk_plan,
+    keyframe_of,
+    kind_of,
+    solve_linear,
+)
 from memscal.graph.prior import CalibrationPrior
 from memscal.io.records import CalibrationLog, ImuSamples, LogMetadata, ReferenceNav
 from memscal.io.timing import SampleClock
@@ -1516,7 +1522,7 @@ def _last_of_each_kind(values: gtsam.Values) -> list[int]:
     marginals a solve keeps (the posterior draws' scale, reference_fit.posterior_samples)."""
     last: dict[int, int] = {}
     for key in values.keys():
-        kind = key >> 56
+        kind = kind_of(key)
         if key > last.get(kind, -1):
             last[kind] = key
     return list(last.values())

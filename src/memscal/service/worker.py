@@ -202,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
                     msg = _run_reporting(spec)
                     # "recycle": this worker exits now; the service gives it no next job
                     msg["recycle"] = rss_bytes() > spec.get("recycle_rss_bytes",
-                                                             RECYCLE_RSS_BYTES)
+                                                            RECYCLE_RSS_BYTES)
                     _emit(msg)
                     if msg["recycle"]:
                         return 0
