@@ -54,4 +54,4 @@ def ideal_keyframe_measurements(driving_s: float, stationary_s: float, seed: int
     cal._flush_clocks()
     kf = cal._keyframes(final=True)
     n = kf.size - 1
-    return cal._measurements(kf, 0, n, cal.lin), n
+    return cal._measurements(kf, cal._final_ranges(n), cal.lin), n

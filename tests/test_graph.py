@@ -56,7 +56,7 @@ def _interval_mismatch(log):
     cal.add(log.mems, log.reference, log.reference_imu)
     cal._flush_clocks()
     kf = cal._keyframes(final=True)
-    m = cal._measurements(kf, 0, kf.size - 1, cal.lin)
+    m = cal._measurements(kf, cal._final_ranges(kf.size - 1), cal.lin)
     g = m["ref"].gravity_e
     rot, vel = [], []
     for k in range(kf.size - 1):

@@ -137,18 +137,20 @@ def test_a_pass_in_blocks_equals_the_pass_in_one_block(monkeypatch):
     sim = cached_simulation("gkv10-bench", 1, 150.0, stationary_s=60.0)
     log = with_truth_reference(sim)
 
-    def measure(block):
+    def measure(block, chunk):
         monkeypatch.setattr(smoother_module, "MEASURE_BLOCK", block)
-        cal = Smoother(log.metadata, SmootherConfig())
+        cal = Smoother(log.metadata, SmootherConfig(chunk_keyframes=chunk))
         cal.add(log.mems, log.reference, log.reference_imu)
         cal._flush_clocks()
         kf = cal._keyframes(final=True)
-        return cal._measurements(kf, 0, kf.size - 1, cal.lin)
+        ranges = cal._final_ranges(kf.size - 1)
+        ends = [min(a + block, hi) for lo, hi in ranges for a in range(lo, hi, block)]
+        return cal._measurements(kf, ranges, cal.lin), np.array(ends[:-1])
 
-    one, blocks = measure(10**6), measure(37)
+    (one, _), (blocks, ends) = measure(10**6, 10**6), measure(37, 100)
     n = one["dt"].shape[0]
-    assert n > 150
-    edges = np.arange(37, n, 37) - 1              # intervals ending on a block's edge
+    assert n > 150 and ends.size > 4 and 100 in ends
+    edges = ends - 1                              # intervals ending on a block's edge
     for key in ("phi", "dvel", "dpos", "dt", "w_sub", "a_sub", "dt_sub", "rimu_w", "rimu_a",
                 "u_a", "u_g", "m_aa", "m_ag", "m_gg", "theta_raw", "mems_ok", "rimu_ok"):
         a, b = np.asarray(one[key], float), np.asarray(blocks[key], float)

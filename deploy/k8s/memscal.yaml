@@ -84,6 +84,9 @@ spec:
             - --blobs
             - $(MEMSCAL_BLOBS)
           env:
+            # the smoother's temporary files (~190 MB per hour of log) on the data volume
+            - name: TMPDIR
+              value: /data
             - name: POD_NAME
               valueFrom:
                 fieldRef: {fieldPath: metadata.name}

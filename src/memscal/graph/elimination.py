@@ -11,9 +11,11 @@ eliminated from it). The arithmetic is the batch solve's in another order: the s
 equals a whole-graph QR solve to round-off.
 
 Memory: the conditionals, copied out at their own size (R and S, ~15 x 61 numbers, 7 kB
-per keyframe; gtsam's QR conditionals keep the whole eliminated block, ~35 kB), and one
-chunk's factors, not iSAM2's tree with its cached separator factors (~180 kB per keyframe
-with the globals in every clique); time: one partial elimination per chunk instead of an
+per keyframe; gtsam's QR conditionals keep the whole eliminated block, ~35 kB) into a
+file-backed arena (memscal.graph.stream_buffer.MappedArena: resident while written and
+while back-substituted, one chunk at a time), and one chunk's factors, not iSAM2's tree
+with its cached separator factors (~180 kB per keyframe with the globals in every
+clique); time: one partial elimination per chunk instead of an
 iSAM2 update, about 0.2 ms per keyframe.
 
 Public names: ChunkedElimination, chunk_plan, keyframe_of, kind_of, solve_linear,
@@ -29,6 +31,7 @@ import numpy as np
 
 from memscal.errors import MemscalError
 from memscal.graph import factors as fx
+from memscal.graph.stream_buffer import MappedArena
 
 #: The variables not indexed by a keyframe, eliminated last.
 GLOBAL_KEYS = frozenset((fx.C_KEY, fx.RB_KEY, fx.M_KEY))
@@ -57,6 +60,7 @@ class ChunkedElimination:
         self._size_of_kind: dict[int, int] = {}     # Symbol letter -> variable size
         self._eliminated: set[int] = set()
         self._separator: tuple | None = None
+        self._arena = MappedArena()
 
     def add(self, factors: gtsam.GaussianFactorGraph, keep: Callable[[int], bool]) -> None:
         """Join ``factors`` with the carried separator and eliminate every variable for
@@ -83,6 +87,7 @@ class ChunkedElimination:
         self._eliminated.update(gone)
         self._separator = None
         self._chunks.append(self._compact(tree, gone))
+        self._arena.release([c.span for c in self._chunks[-1]])
 
     def separator(self) -> tuple[gtsam.VectorValues, Callable[[int], np.ndarray]]:
         """The carried variables' solution given everything added so far, and a function
@@ -136,7 +141,8 @@ class ChunkedElimination:
                     raise MemscalError("internal error: the sizes of a clique's variables "
                                        f"do not add up ({gtsam.DefaultKeyFormatter(first)})")
             n, offsets = sizes
-            out.append(_Clique(keys[:n], offsets, keys[n:], r, sm, np.array(cond.d())))
+            out.append(_Clique(keys[:n], offsets, keys[n:], self._arena, r, sm,
+                               np.array(cond.d())))
         return out
 
     def _learn_sizes(self, cond: gtsam.GaussianConditional, keys: list[int]) -> None:
@@ -184,31 +190,56 @@ class ChunkedElimination:
         """Every variable's solution: the separator's, then each chunk's conditionals
         back-substituted, the last chunk first; ``release``: the conditionals are dropped
         as they are used (the separator and its marginals stay)."""
-        given = self.separator()[0]
-        x = {k: given.at(k) for k in self.carried.keyVector()}
+        out = gtsam.VectorValues(self.separator()[0])
         chunks = self._chunks if release else list(self._chunks)
         while chunks:
-            for c in chunks.pop():
-                parents = [x[k] for k in c.parents]
-                rhs = c.d - c.s @ np.concatenate(parents) if parents else c.d
+            chunk = chunks.pop()
+            for c in chunk:
+                # the parents' solution read back from the result: held once (~0.35 kB
+                # per keyframe), not also in a dict of numpy arrays
+                rhs = (c.d - c.s @ np.concatenate([out.at(k) for k in c.parents])
+                       if c.parents else c.d)
                 sol = np.linalg.solve(c.r, rhs)      # R is upper triangular: no pivoting
                 for k, a, b in zip(c.frontals, c.offsets[:-1], c.offsets[1:], strict=True):
-                    x[k] = sol[a:b]
-        out = gtsam.VectorValues()
-        for k, v in x.items():
-            out.insert(k, v)
+                    out.insert(k, sol[a:b])
+            self._arena.release([c.span for c in chunk])
         return out
 
 
 class _Clique:
     """One clique's conditional R x_f = d - S x_p, at its own size (gtsam's QR conditional
-    keeps a view into the whole block it was eliminated from, 4-5 times as large)."""
+    keeps a view into the whole block it was eliminated from, 4-5 times as large), its
+    numbers [R | S | d] in ``arena``."""
 
-    __slots__ = ("d", "frontals", "offsets", "parents", "r", "s")
+    __slots__ = ("arena", "frontals", "handle", "offsets", "parents", "shape")
 
-    def __init__(self, frontals, offsets, parents, r, s, d):
+    def __init__(self, frontals, offsets, parents, arena: MappedArena, r, s, d):
         self.frontals, self.offsets, self.parents = frontals, offsets, parents
-        self.r, self.s, self.d = r, s, d
+        self.arena = arena
+        n = r.shape[1]
+        self.shape = (r.shape[0], n + s.shape[1] + 1)
+        self.handle, block = arena.allocate(self.shape)
+        block[:, :n], block[:, n:-1], block[:, -1] = r, s, d
+
+    def _block(self) -> np.ndarray:
+        return self.arena.get(self.handle, self.shape)
+
+    @property
+    def span(self) -> tuple[tuple[int, int], int]:
+        """(handle, size) of its numbers in the arena (MappedArena.release)."""
+        return self.handle, self.shape[0] * self.shape[1]
+
+    @property
+    def r(self) -> np.ndarray:
+        return self._block()[:, :self.shape[0]]
+
+    @property
+    def s(self) -> np.ndarray:
+        return self._block()[:, self.shape[0]:-1]
+
+    @property
+    def d(self) -> np.ndarray:
+        return self._block()[:, -1]
 
 
 def _conditional_covariance(cond: gtsam.GaussianConditional) -> np.ndarray:

@@ -10,7 +10,7 @@ acceleration ``2 omega_ie x v`` (``ac_b``, with the reference velocity) are remo
 MEMS increments before preintegration; normal gravity (which contains the centrifugal term)
 at each interval's midpoint is the preintegration's gravity vector.
 
-Public names: ReferenceAtKeyframes, keyframe_rows, fill_outages, window, reference_at_keyframes,
+Public names: ReferenceAtKeyframes, fill_outages, window, reference_at_keyframes,
 earth_terms_in_body, reference_imu_for_mems, mems_pose_in_ecef, AttitudeErrors, at_rest,
 rotation_in_window.
 """
@@ -51,11 +51,6 @@ class ReferenceAtKeyframes:
     att_cov_e: np.ndarray
     pos_cov_e: np.ndarray
     c_ne: np.ndarray
-
-
-def keyframe_rows(refk: ReferenceAtKeyframes, start: int, stop: int) -> ReferenceAtKeyframes:
-    """Keyframes start .. stop-1 of ``refk`` (views)."""
-    return ReferenceAtKeyframes(**{k: v[start:stop] for k, v in refk.__dict__.items()})
 
 
 def fill_outages(ref: ReferenceNav, spacing_s: float, imus: list[tuple[ImuSamples, bool]],

@@ -467,10 +467,7 @@ def _time_offset_report(smoother, c: np.ndarray, sig: np.ndarray) -> dict:
 def _timing_report(smoother, m: dict) -> dict:
     """What the clocks did to the IMU stamps, the reference outages (no factor bridges
     them), and the keyframes and intervals left without reference, MEMS or reference IMU."""
-    from memscal.nav.epochs import outages
-
-    ref_t = smoother._ref.get().time_s
-    out = outages(ref_t, smoother._stream_spacing("reference", ref_t))
+    out = smoother.reference_outages()
     clocks = {k: c.report.to_json() for k, c in smoother.clocks.items()}
     warnings = clock_warnings(clocks)
     return {

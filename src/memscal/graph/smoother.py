@@ -40,12 +40,14 @@ from memscal.graph.elimination import (
     solve_linear,
 )
 from memscal.graph.prior import CalibrationPrior
+from memscal.graph.stream_buffer import MappedArena, StreamBuffer, release_pages
 from memscal.io.records import CalibrationLog, ImuSamples, LogMetadata, ReferenceNav
 from memscal.io.timing import SampleClock
 from memscal.nav import increments, transform
 from memscal.nav.epochs import Epochs, outages, select_epochs
 from memscal.nav.error_model import correct
 from memscal.reference_model import FamilyErrors
+from memscal.resources import trim_heap
 
 
 @dataclass
@@ -107,49 +109,6 @@ class _Lin:
                    c[fx.SL_KA].reshape(3, 3).copy(), drift, att_err, tau)
 
 
-class _Buffer:
-    """Appends streamed records into arrays that grow by doubling (amortized O(1))."""
-
-    def __init__(self):
-        self._arrays: dict | None = None
-        self._type = None
-        self.n = 0
-        self._view = None
-        self.capacity_hint = 0
-        self.last_raw_time: float | None = None     # of the pieces given to Smoother.add
-
-    def add(self, rec) -> None:
-        if rec is None or len(rec) == 0:
-            return
-        fields = {k: v for k, v in rec.__dict__.items()}
-        m = len(rec)
-        if self._arrays is None:
-            self._type = type(rec)
-            cap = max(2 * m, 1024, self.capacity_hint)
-            self._arrays = {k: None if v is None else np.empty((cap, *v.shape[1:]), v.dtype)
-                            for k, v in fields.items()}
-        for k, v in fields.items():
-            buf = self._arrays[k]
-            if buf is None or v is None:
-                self._arrays[k] = None
-                continue
-            if self.n + m > buf.shape[0]:
-                grown = np.empty((max(2 * buf.shape[0], self.n + m), *buf.shape[1:]), buf.dtype)
-                grown[:self.n] = buf[:self.n]
-                self._arrays[k] = buf = grown
-            buf[self.n:self.n + m] = v
-        self.n += m
-        self._view = None
-
-    def get(self):
-        if self._arrays is None:
-            return None
-        if self._view is None:
-            self._view = self._type(**{k: None if v is None else v[:self.n]
-                                       for k, v in self._arrays.items()})
-        return self._view
-
-
 #: What the drift factors need of each interval (memscal.graph.factors.drift_factors).
 _INTERVAL_KEYS = ("u_a", "u_g", "du_a", "du_g", "m_aa", "m_ag", "m_gg")
 _MAPS = ("m_aa", "m_ag", "m_gg")
@@ -170,6 +129,11 @@ def _interval_rows(m: dict) -> np.ndarray:
 
 #: Intervals per block of _measurements (~30 MB of per-sample arrays at 100 Hz).
 MEASURE_BLOCK = 500
+#: A block's reads of the streams lie within this many seconds of its keyframes (the
+#: widest: the outage bridging, 4 s; the stamps moved by the time offset, TAU_LIN_MAX_S):
+#: its pages are released by that window (the pieces added while streaming fall in a
+#: later chunk's), and everything at the end of a pass over the whole log.
+RELEASE_MARGIN_S = 30.0
 
 
 def _joined(parts: list[dict]) -> dict:
@@ -186,6 +150,82 @@ def _joined(parts: list[dict]) -> dict:
         else:
             out[key] = [row for x in arrays for row in x]
     return out
+
+
+#: The pseudo-samples of each interval (the IMU factors' inputs, ~2 kB per interval).
+_PSEUDO_KEYS = ("w_sub", "a_sub", "dt_sub", "rimu_w", "rimu_a", "rimu_dt")
+
+
+class _MappedRows:
+    """The pseudo-samples of a pass over the whole log, block after block, in file-backed
+    arenas (memscal.graph.stream_buffer): once the factors are built, only the noise
+    adaptation reads them again, and held in memory they were ~10 MB per hour of log.
+    Readers release the pages as they go (release_pages)."""
+
+    def __init__(self, intervals: int):
+        self._intervals = intervals
+        self._arenas: dict[str, MappedArena] = {}
+        self._parts: dict[str, list[tuple[tuple[int, int], tuple[int, ...]]]] = {}
+
+    def take(self, part: dict) -> None:
+        """Move ``part``'s pseudo-samples into the arenas (each sized for every interval
+        at the first part's sub-sample count, so consecutive parts adjoin)."""
+        for k in _PSEUDO_KEYS:
+            if k in part:
+                arr = np.asarray(part.pop(k), np.float64)
+                arena = self._arenas.get(k)
+                if arena is None:
+                    arena = self._arenas[k] = MappedArena(
+                        self._intervals * int(np.prod(arr.shape[1:])))
+                handle = arena.put(arr)
+                self._parts.setdefault(k, []).append((handle, arr.shape))
+                arena.release([(handle, arr.size)])
+
+    def joined(self) -> dict:
+        """Per key one view over every part, or where the parts' sub-sample counts differ
+        (an interval shorter than imu_substeps samples), a list of per-interval views."""
+        out = {}
+        for k, arena in self._arenas.items():
+            parts = self._parts[k]
+            shape0 = parts[0][1]
+            if arena.segments == 1 and all(sh[1:] == shape0[1:] for _, sh in parts):
+                out[k] = arena.get(parts[0][0], (sum(sh[0] for _, sh in parts), *shape0[1:]))
+            else:
+                out[k] = [row for handle, sh in parts for row in arena.get(handle, sh)]
+        return out
+
+
+def _blocks(ranges: list[tuple[int, int]]):
+    """The blocks (a, b) of interval ranges (lo, hi): each range cut every MEASURE_BLOCK
+    intervals."""
+    for lo, hi in ranges:
+        for a in range(lo, hi, MEASURE_BLOCK):
+            yield a, min(a + MEASURE_BLOCK, hi)
+
+
+#: The per-keyframe entries of a block's static inputs (Smoother._static).
+_KEYFRAME_KEYS = ("times", "rest", "on_ref", "rate_b")
+
+
+def _joined_keyframes(statics: list[dict]) -> dict:
+    """The per-keyframe static inputs of consecutive blocks (each block holds its last
+    keyframe, the next block's first), joined."""
+    if len(statics) == 1:
+        return {k: statics[0][k] for k in (*_KEYFRAME_KEYS, "ref")}
+    out = {k: np.concatenate([st[k][:-1] for st in statics[:-1]] + [statics[-1][k]])
+           for k in _KEYFRAME_KEYS}
+    refs = [st["ref"] for st in statics]
+    out["ref"] = problem.ReferenceAtKeyframes(**{
+        f: np.concatenate([r.__dict__[f][:-1] for r in refs[:-1]] + [refs[-1].__dict__[f]])
+        for f in refs[0].__dict__})
+    return out
+
+
+def _release_pseudo(m: dict) -> None:
+    """Unmap the pages of the pseudo-samples read so far (where file-backed)."""
+    for k in _PSEUDO_KEYS:
+        v = m.get(k)
+        release_pages(v[0] if isinstance(v, list) and v else v)
 
 
 def _interval_of_row(row: np.ndarray) -> dict:
@@ -255,7 +295,7 @@ def _absolute_scale(gm_ref: bool, model: FamilyErrors, dt_s: float) -> float:
     return max(1.0, model.tau_s / dt_s) * model.gm_scale**2 + model.white_scale**2
 
 
-def _check_increasing(name: str, rec, buf: _Buffer) -> None:
+def _check_increasing(name: str, rec, buf: StreamBuffer) -> None:
     """Stream pieces must follow each other in time (the log validator reports the samples
     of a file that do not; this guards the streaming interface)."""
     if rec is None or len(rec) == 0:
@@ -281,7 +321,7 @@ class Smoother:
         self.prior = CalibrationPrior.from_sources(metadata, factory, self.cfg)
         self.progress = progress or (lambda phase, frac, est: None)
         self.expected_end_s = expected_end_s
-        self._mems, self._ref, self._rimu = _Buffer(), _Buffer(), _Buffer()
+        self._mems, self._ref, self._rimu = StreamBuffer(), StreamBuffer(), StreamBuffer()
         # the one place where stamps are regularized and the MEMS clock offset is applied
         self.clocks = {"mems": SampleClock(metadata.mems_rate_hz, metadata.mems_time_offset_s,
                                            self.cfg.regularize_stamps, "MEMS")}
@@ -296,9 +336,9 @@ class Smoother:
                                          "final": 0.0}
         self.partials: list[PartialEstimate] = []
         self._t0 = None
-        # per interval: mean corrected [specific force, rate] and their rates of change
-        self._u = np.zeros((0, 93))
-        self._split_cache: dict = {}
+        # each streaming chunk's intervals: mean corrected [specific force, rate] and their
+        # rates of change (_interval_rows)
+        self._u_chunks: list[np.ndarray] = []
         self._zero_bias_values = gtsam.Values()   # B(0 .. count-1) at zero (_zero_biases)
         self._zero_bias_count = 0
         self._static_cache: dict = {}
@@ -397,12 +437,11 @@ class Smoother:
 
     # ------------------------------------------------------------ measurements per chunk
     def _static(self, kf: Epochs, lo: int, hi: int) -> dict:
-        """What intervals lo..hi-1 need that does not depend on the calibration estimate:
-        the MEMS samples split at the keyframe instants (memscal.nav.increments), the
-        reference window with its outages bridged by dead reckoning (for the Earth terms and
-        the starting poses only), the reference at the keyframes (and, on first use, the
-        Earth terms and reference IMU increments in the reference's body axes, see
-        _earth_inputs). Cached (the relinearization passes reuse it)."""
+        """What the block of intervals lo..hi-1 needs that does not depend on the
+        calibration estimate: its keyframe times, the reference window around it with its
+        outages bridged by dead reckoning (for the Earth terms and the starting poses
+        only), the body rate and the reference at the keyframes, and which stand still.
+        Cached: every pass over the log cuts it into the same blocks (_final_ranges)."""
         key = (lo, hi)
         if key in self._static_cache:
             return self._static_cache[key]
@@ -436,15 +475,11 @@ class Smoother:
         self._static_cache[key] = out
         return out
 
-    def _split(self, st: dict, key: tuple[int, int], tau: float) -> dict:
-        """The MEMS samples, their stamps moved by the time offset ``tau`` (s), split at the
-        keyframe instants (memscal.nav.increments), with the Earth terms per sample in the
-        reference's body axes. Kept for the next pass only where the time offset is held
-        (an estimated one moves with every pass, and the kept splits would be a second copy
-        of the MEMS stream, ~55 MB per hour at 200 Hz, that no pass reads)."""
-        got = self._split_cache.get(key)
-        if got is not None and got["tau"] == tau:
-            return got
+    def _split(self, st: dict, tau: float) -> dict:
+        """The MEMS samples around a block (static inputs ``st``), their stamps moved by the
+        time offset ``tau`` (s), split at its keyframe instants (memscal.nav.increments).
+        Made anew by every pass: kept, the splits would be a second copy of the MEMS
+        stream (~55 MB per hour at 200 Hz)."""
         mems = self._mems.get()
         gap_dt = increments.GAP_FACTOR * self._stream_spacing("mems", mems.time_s)
         # the samples around the chunk only: a shifted copy of the whole stream per chunk
@@ -456,10 +491,7 @@ class Smoother:
                     else float(mems.time_s[a] - mems.time_s[a - 1]))
         split = increments.split_at(mems.time_s[a:b] + tau, mems.dtheta_rad[a:b],
                                     mems.dvel_m_s[a:b], first_dt, st["times"], gap_dt)
-        out = {"tau": tau, "split": split, "mems_ok": ~split.interval_has_gap()}
-        if not self.cfg.estimate_time_offset:
-            self._split_cache[key] = out
-        return out
+        return {"split": split, "mems_ok": ~split.interval_has_gap()}
 
     def _bridged_reference(self, times: np.ndarray) -> ReferenceNav:
         """The reference around keyframe ``times`` with its outages filled by dead
@@ -485,22 +517,10 @@ class Smoother:
                       ) -> dict:
         """Per MEMS sample (of the split ``sp``) the Earth rate and Coriolis terms in body
         axes ('we_b', 'ac_b'), and the reference IMU's pseudo-samples, in the body axes of
-        the reference attitude (att_err None: computed once, kept with the static inputs
-        ``st`` and the split) or of the estimate."""
-        if att_err is None and "earth" in sp:
-            return sp["earth"]
+        the reference attitude (att_err None) or of the estimate."""
         we_b, ac_b = problem.earth_terms_in_body(st["ref_w"], self.meta, sp["split"].time_s,
                                                  att_err)
-        if att_err is None and "rimu" in st:
-            rimu = st["rimu"]
-        else:
-            rimu = self._reference_imu(st, att_err)
-            if att_err is None:
-                st["rimu"] = rimu
-        out = {"we_b": we_b, "ac_b": ac_b, **rimu}
-        if att_err is None:
-            sp["earth"] = out
-        return out
+        return {"we_b": we_b, "ac_b": ac_b, **self._reference_imu(st, att_err)}
 
     def _reference_imu(self, st: dict, att_err: problem.AttitudeErrors | None = None) -> dict:
         """The reference IMU preintegrated over exactly each interval between keyframe
@@ -521,31 +541,75 @@ class Smoother:
         w, a, dt = fx.pseudo_samples(th_s, v_s, p_s, dt_s)
         return {"rimu_w": w, "rimu_a": a, "rimu_dt": dt, "rimu_ok": ok}
 
-    def _measurements(self, kf: Epochs, lo: int, hi: int, lin: _Lin) -> dict:
-        """Everything the factors of intervals lo..hi-1 need, under corrections lin: the
-        corrected MEMS data preintegrated exactly per interval, block by block
-        (MEASURE_BLOCK intervals: a pass over the whole log holds one block's per-sample
-        arrays at a time, not the drive's)."""
+    def _measurements(self, kf: Epochs, ranges: list[tuple[int, int]], lin: _Lin) -> dict:
+        """Everything the factors of the intervals of ``ranges`` (consecutive (lo, hi)
+        pairs) need, under corrections lin: the corrected MEMS data preintegrated exactly
+        per interval, block by block (each range cut into MEASURE_BLOCK intervals at most).
+        Each block reads only the samples around it, and the streams' pages are released
+        after it: a pass over the whole log holds one block's samples at a time, not the
+        drive's."""
         t_start = time.perf_counter()
-        st = self._static(kf, lo, hi)
-        blocks = st.setdefault("blocks", {})
-        parts = []
-        for a in range(lo, hi, MEASURE_BLOCK):
-            b = min(a + MEASURE_BLOCK, hi)
-            if (a, b) not in blocks:
-                blocks[(a, b)] = {"times": st["times"][a - lo:b - lo + 1],
-                                  "ref_w": st["ref_w"],
-                                  "ref": problem.keyframe_rows(st["ref"], a - lo, b - lo + 1)}
-            parts.append(self._block_measurements(blocks[(a, b)], a, b, lin))
-        out = {k: v for k, v in st.items() if k not in ("rimu", "blocks")}
+        statics, parts = [], []
+        mapped = _MappedRows(ranges[-1][1] - ranges[0][0]) if len(ranges) > 1 else None
+        for a, b in _blocks(ranges):
+            st = self._static(kf, a, b)
+            statics.append(st)
+            part = self._block_measurements(st, a, b, lin)
+            if mapped is not None:
+                mapped.take(part)
+            parts.append(part)
+            self._release_streams(st["times"])
+        if mapped is not None:
+            self._release_streams()          # a pass's end: whatever else it read
+        out = _joined_keyframes(statics)
         out.update(_joined(parts))
+        if mapped is not None:
+            out.update(mapped.joined())
         self.timings["preintegration"] += time.perf_counter() - t_start
         return out
 
+    def _final_ranges(self, n_int: int) -> list[tuple[int, int]]:
+        """The chunks of the streaming pass over intervals 0..n_int-1: the passes over the
+        whole log read the log around the same blocks, whose static inputs are kept."""
+        n = self.cfg.chunk_keyframes
+        return [(a, min(a + n, n_int)) for a in range(0, n_int, n)]
+
+    def _keyframe_reference(self, kf: Epochs) -> problem.ReferenceAtKeyframes:
+        """The reference at every keyframe (problem.reference_at_keyframes), from the
+        blocks' static inputs."""
+        statics = []
+        for a, b in _blocks(self._final_ranges(kf.size - 1)):
+            known = (a, b) in self._static_cache
+            statics.append(self._static(kf, a, b))
+            if not known:
+                self._release_streams(statics[-1]["times"])
+        return _joined_keyframes(statics)["ref"]
+
+    def reference_outages(self) -> list[tuple[float, float]]:
+        """The reference stream's outages (memscal.nav.epochs.outages), read a block of
+        samples at a time."""
+        ref_t = self._ref.get().time_s
+        spacing = self._stream_spacing("reference", ref_t)
+        out: list[tuple[float, float]] = []
+        step = 1 << 20
+        for a in range(0, max(ref_t.size - 1, 0), step):
+            out += outages(ref_t[a:a + step + 1], spacing)      # blocks share one sample
+            release_pages(ref_t)
+        return out
+
+    def _release_streams(self, times: np.ndarray | None = None) -> None:
+        """Give the stream buffers' pages back to the kernel (memscal.graph.stream_buffer):
+        those of the samples within RELEASE_MARGIN_S of a block's keyframe ``times`` (what
+        the block read, and the pieces added since the last chunk), else all."""
+        window = (None, None) if times is None else (times[0] - RELEASE_MARGIN_S,
+                                                     times[-1] + RELEASE_MARGIN_S)
+        for buf in (self._mems, self._ref, self._rimu):
+            buf.release(*window)
+
     def _block_measurements(self, st: dict, lo: int, hi: int, lin: _Lin) -> dict:
-        """_measurements' per-interval outputs for one block lo..hi-1 (``st``: its keyframe
-        times, the reference window and the reference at its keyframes)."""
-        entry = self._split(st, (lo, hi), lin.tau)
+        """_measurements' per-interval outputs for one block lo..hi-1 (``st``: its static
+        inputs, _static)."""
+        entry = self._split(st, lin.tau)
         sp = entry["split"]
         rel, dt = sp.index, sp.dt_s
         if lin.drift.shape[0] >= hi:
@@ -611,13 +675,16 @@ class Smoother:
     # --------------------------------------------------------------------------- factors
     def _factors(self, kf: Epochs, lo: int, hi: int, lin: _Lin, m: dict,
                  first: bool, u_prev: np.ndarray | None, d_all: np.ndarray,
-                 init: gtsam.Values | None = None, lin_prev: _Lin | None = None):
+                 init: gtsam.Values | None = None, lin_prev: _Lin | None = None,
+                 consume: bool = False):
         """Factors and initial values for keyframes lo..hi (intervals lo..hi-1); with
         ``init``, the values start from it (biases reset to zero: their corrections are now
-        in the data). Returns (graph, values, kinds, u_prev); kinds[i] names factor i."""
+        in the data; ``consume``: in ``init`` itself, which the caller no longer needs, not
+        in a copy). Returns (graph, values, kinds, u_prev); kinds[i] names factor i."""
         cfg, pr = self.cfg, self.prior
         graph = gtsam.NonlinearFactorGraph()
-        values = gtsam.Values() if init is None else gtsam.Values(init)
+        values = (gtsam.Values() if init is None else init if consume
+                  else gtsam.Values(init))
         kinds: list[str] = []
 
         def add(f, kind) -> int:
@@ -675,6 +742,8 @@ class Smoother:
             values.update(zero_b)
         g_gtsam = fx.gtsam_gravity(refk.gravity_e, refk.pos_e)    # all keyframes at once
         for j in range(n_int):
+            if j % MEASURE_BLOCK == 0:
+                _release_pseudo(m)
             k = lo + j
             dt = m["dt"][j]
             if m["mems_ok"][j]:
@@ -709,6 +778,7 @@ class Smoother:
                                                                       dt)
                                               + np.eye(3) * 1e-10),
                     "increments")
+        _release_pseudo(m)
         return graph, values, kinds, _interval(m, n_int - 1)
 
     def _drift_factors(self, lo: int, n_int: int, ld: dict, ld_prev: dict, m: dict,
@@ -983,11 +1053,11 @@ class Smoother:
             if self.cfg.relinearize_chunks and self.partials:
                 last = self.partials[-1].calibration
                 self.lin = _Lin.from_c(last, np.zeros((0, 6)))
-            m = self._measurements(kf, lo, hi, self.lin)
+            m = self._measurements(kf, [(lo, hi)], self.lin)
             self._chunk_lins.append((lo, hi, self.lin))
-            self._u = np.vstack([self._u[:lo], _interval_rows(m)])
+            u_prev = None if lo == 0 else _interval_of_row(self._u_chunks[-1][-1])
+            self._u_chunks.append(_interval_rows(m))
             d_all = np.zeros((hi, 6))
-            u_prev = None if lo == 0 else _interval_of_row(self._u[lo - 1])
             graph, values, kinds, _ = self._factors(kf, lo, hi, self.lin, m, lo == 0, u_prev,
                                                     d_all, lin_prev=lin_prev)
             t0 = time.perf_counter()
@@ -1024,16 +1094,19 @@ class Smoother:
             return k is None or k >= hi - 1 or k == prev or key == anchor
         return keep
 
-    def _full_graph(self, lin: _Lin, init: gtsam.Values | None = None, m: dict | None = None):
+    def _full_graph(self, lin: _Lin, init: gtsam.Values | None = None, m: dict | None = None,
+                    consume: bool = False):
         """The whole graph under corrections lin (one linearization of the data; ``m``:
-        its measurements, where already made under lin)."""
+        its measurements, where already made under lin; ``init``, ``consume``: as in
+        _factors)."""
         kf = self.kf
         n_int = kf.size - 1
         if m is None:
-            m = self._measurements(kf, 0, n_int, lin)
+            m = self._measurements(kf, self._final_ranges(n_int), lin)
         graph, values, kinds, _ = self._factors(kf, 0, n_int, lin, m, True, None,
                                                 lin.drift if lin.drift.shape[0] == n_int
-                                                else np.zeros((n_int, 6)), init)
+                                                else np.zeros((n_int, 6)), init,
+                                                consume=consume)
         return graph, values, kinds, m
 
     def _solve(self, graph, values):
@@ -1067,34 +1140,37 @@ class Smoother:
 
         return est, solve_linear(graph, n, marginal_keys=probes, values=est)[1]
 
-    def _drift_series(self, est, lins: list[tuple[int, int, _Lin]]) -> np.ndarray:
+    def _drift_series(self, est, lins: list[tuple[int, int, _Lin]], iv: dict) -> np.ndarray:
         """d(k) = (I + K^) B(k) - (b - b^) - (K - K^) u(k) - (tau - tau^) (I + K^) du(k)
         + d^(k) per interval, (K, 6) [accel, gyro], with the corrections (lo, hi, lin) each
-        interval was built with."""
+        interval was built with; ``iv``: the intervals' rates of change and matrix maps
+        ('du_a', 'du_g', 'm_aa', 'm_ag', 'm_gg', as in a pass's measurements)."""
         c = est.atVector(fx.C_KEY)
-        n_int = self._u.shape[0]
+        n_int = iv["du_a"].shape[0]
         bias = np.array([est.atConstantBias(fx.B(k)).vector() for k in range(n_int)])
         ka, kg = c[fx.SL_KA].reshape(3, 3), c[fx.SL_KG].reshape(3, 3)
         out = np.empty((n_int, 6))
         tau = float(c[fx.SL_TAU][0])
         for lo, hi, lin in lins:
             d_old = lin.drift[lo:hi] if lin.drift.shape[0] >= hi else np.zeros((hi - lo, 6))
-            b, u = bias[lo:hi], self._u[lo:hi]
+            b = bias[lo:hi]
             t_a, t_g = np.eye(3) + lin.ka, np.eye(3) + lin.kg
-            m_aa, m_ag, m_gg = matrix_maps(u)
+            m_aa, m_ag, m_gg = (iv[k][lo:hi] for k in _MAPS)
             out[lo:hi, :3] = (b[:, :3] @ t_a.T - (c[fx.SL_BA] - lin.ba)
                               - m_aa @ (ka - lin.ka).ravel() - m_ag @ (kg - lin.kg).ravel()
-                              - (tau - lin.tau) * u[:, 6:9] @ t_a.T + d_old[:, :3])
+                              - (tau - lin.tau) * iv["du_a"][lo:hi] @ t_a.T + d_old[:, :3])
             out[lo:hi, 3:] = (b[:, 3:] @ t_g.T - (c[fx.SL_BG] - lin.bg)
                               - m_gg @ (kg - lin.kg).ravel()
-                              - (tau - lin.tau) * u[:, 9:12] @ t_g.T + d_old[:, 3:])
+                              - (tau - lin.tau) * iv["du_g"][lo:hi] @ t_g.T + d_old[:, 3:])
         return out
 
-    def _attitude_errors(self, est) -> problem.AttitudeErrors:
+    def _attitude_errors(self, est, refk: problem.ReferenceAtKeyframes | None = None
+                         ) -> problem.AttitudeErrors:
         """The reference's attitude error at every keyframe under estimate ``est``:
-        Log(R_ref R^T) (an ECEF rotation vector, rad) in NED axes."""
+        Log(R_ref R^T) (an ECEF rotation vector, rad) in NED axes; ``refk``: the reference
+        at every keyframe, where at hand (a pass's measurements)."""
         kf = self.kf
-        refk = self._static(kf, 0, kf.size - 1)["ref"]
+        refk = self._keyframe_reference(kf) if refk is None else refk
         eps = np.zeros((kf.size, 3))
         ks = np.array([k for k in range(kf.size) if est.exists(fx.X(k))], int)
         if ks.size:
@@ -1121,7 +1197,7 @@ class Smoother:
         span_s = float(self.kf.time_s[-1] - self.kf.time_s[0])
         changed = False
         n_int = self.kf.size - 1
-        m = self._measurements(self.kf, 0, n_int, lin)
+        m = self._measurements(self.kf, self._final_ranges(n_int), lin)
         # everything but the drift factors is linearized once: only those change
         graph, _, kinds, _ = self._full_graph(lin, init=est, m=m)
         fixed = gtsam.NonlinearFactorGraph()
@@ -1209,7 +1285,9 @@ class Smoother:
         shifted = [est.retract(d) for d in draws]
         g = m["ref"].gravity_e
         num, den = np.zeros(2), np.zeros(2)
-        for i in idx:
+        for n, i in enumerate(idx):
+            if n % MEASURE_BLOCK == 0:
+                _release_pseudo(m)
             f = graph.at(i)
             j = gtsam.Symbol(f.keys()[0]).index()
             r0 = np.asarray(f.unwhitenedError(est))
@@ -1337,11 +1415,14 @@ class Smoother:
     def _relinearize(self, est, lin: _Lin, c_lin: np.ndarray, sigma: np.ndarray,
                      history: list[dict], rnd: int):
         """Full relinearization passes of the whole log under the current configuration
-        until a pass moves no calibration variable by convergence_sigma."""
+        until a pass moves no calibration variable by convergence_sigma. ``est`` becomes
+        the first pass's start (its biases set to zero): every caller passes an estimate
+        it is done with (a copy of the whole log's values is ~0.45 kB per keyframe)."""
         for _ in range(max(1, self.cfg.outer_iterations)):
             # start from the previous poses, velocities and calibration
-            graph, values, kinds, m = self._full_graph(lin, init=est)
+            graph, values, kinds, m = self._full_graph(lin, init=est, consume=True)
             est, cov_of = self._solve(graph, values)
+            trim_heap()          # the solve's per-chunk linearizations are freed
             c = est.atVector(fx.C_KEY)
             moved = float(np.max(np.abs(c - c_lin) / np.maximum(sigma, 1e-300)))
             history.append({"iteration": len(history) + 1, "reference_round": rnd,
@@ -1354,9 +1435,8 @@ class Smoother:
                               (self.cfg.outer_iterations * (1 + self.cfg.adapt_rounds))),
                           PartialEstimate(float(self.kf.time_s[-1]), self.kf.size, c, sigma))
             n_int = self.kf.size - 1
-            self._u = _interval_rows(m)
-            lin = _Lin.from_c(c, self._drift_series(est, [(0, n_int, lin)]),
-                              self._attitude_errors(est))
+            lin = _Lin.from_c(c, self._drift_series(est, [(0, n_int, lin)], m),
+                              self._attitude_errors(est, m["ref"]))
             c_lin = c
             if moved < self.cfg.convergence_sigma:
                 break
@@ -1418,17 +1498,18 @@ class Smoother:
             raise MemscalError("not enough overlapping MEMS and reference data to calibrate")
         t0 = time.perf_counter()
         est = self.theta.retract(self.elim.solve(release=True))
-        n_int = self.kf.size - 1
-        drift = self._drift_series(est, self._chunk_lins)
+        rows = np.concatenate(self._u_chunks)
+        self._u_chunks = []
+        drift = self._drift_series(est, self._chunk_lins,
+                                   {"du_a": rows[:, 6:9], "du_g": rows[:, 9:12],
+                                    **dict(zip(_MAPS, matrix_maps(rows), strict=True))})
+        del rows
         history = []
         sigma = np.sqrt(np.diag(self.elim.covariance(fx.C_KEY)))
         c_lin = est.atVector(fx.C_KEY)
-        # the streaming solver and the per-chunk inputs are no longer needed: free them
-        # before the whole graph is built again
+        # the streaming solver is no longer needed: free it before the whole graph is built
         self.elim = self.theta = None
-        self._static_cache = {k: v for k, v in self._static_cache.items()
-                              if k == (0, n_int)}
-        self._split_cache = {}
+        trim_heap()
         lin = _Lin.from_c(c_lin, drift, self._attitude_errors(est))
         assumed = reference_fit.model_of(self.cfg)
         self.reference_rounds: list[dict] = []
@@ -1497,6 +1578,7 @@ class Smoother:
         cov = cov_of(fx.C_KEY)
         rb_cov = cov_of(fx.RB_KEY) if est.exists(fx.RB_KEY) else None
         self.timings["final"] = time.perf_counter() - t0
+        trim_heap()
         return CalibrationResult.build(self, est, cov, graph, kinds, m, lin, history, rb_cov)
 
 

@@ -23,6 +23,7 @@ from memscal.graph.config import SmootherConfig
 from memscal.graph.smoother import Smoother
 from memscal.io.records import CalibrationLog, LogMetadata
 from memscal.noise.auto import MAX_SCAN_S, fill_missing_noise, identify_noise, needs_noise
+from memscal.resources import bound_heap
 
 #: MEMS batches between two solver steps (a batch of the log writer is ~5 s at 200 Hz).
 STEP_EVERY_BATCHES = 20
@@ -36,6 +37,7 @@ def _run(meta: LogMetadata, batches: Iterable[tuple[str, object]], cfg: Smoother
     (memscal.noise.auto), filling what the prior lacks; ``head()``: the log's first MEMS
     samples and reference solution (the coarse stage of a broad prior, memscal.graph.
     coarse)."""
+    bound_heap()          # freed blocks return to the kernel (memscal.resources)
     factory, meta, noise_report = fill_missing_noise(factory, meta, noise)
     mount = None
     vehicle = meta.extra.get("gnss_alignment", {}).get("vehicle_mounting")
@@ -105,8 +107,9 @@ def calibrate(log: CalibrationLog, config: SmootherConfig | None = None,
     noise = None
     if cfg.identify_noise and needs_noise(factory, log.metadata):
         noise = identify_noise(log.mems, log.reference, log.metadata.mems_rate_hz)
-    return _run(log.metadata, batches(), cfg, factory, progress, end, noise=noise,
-                head=lambda: (log.mems, log.reference))
+    counts = {k: len(r) for k, r in streams.items() if r is not None}
+    return _run(log.metadata, batches(), cfg, factory, progress, end, counts, noise,
+                lambda: (log.mems, log.reference))
 
 
 def calibrate_file(path: str | os.PathLike, config: SmootherConfig | None = None,
