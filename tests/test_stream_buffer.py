@@ -53,16 +53,22 @@ def test_the_buffer_holds_the_pieces_through_growth_and_release(hint):
     np.testing.assert_array_equal(got.dvel_m_s, dv)
 
 
-def test_released_pages_leave_the_resident_set():
-    """1e6 samples (56 MB) written: resident; released: under 1 MB of them stays
-    resident, and reading a window maps that window alone."""
-    _, th, _, pieces = _pieces(40, 25000, seed=2)
+def _filled(seed: int):
+    """A buffer of 1e6 samples (5000 s at 200 Hz, 56 MB), the dtheta written and the
+    buffer's arrays."""
+    _, th, _, pieces = _pieces(40, 25000, seed=seed)
     buf = StreamBuffer()
     buf.capacity_hint = 10 ** 6
     for p in pieces:
         buf.add(p)
     got = buf.get()
-    arrays = (got.time_s, got.dtheta_rad, got.dvel_m_s)
+    return buf, th, got, (got.time_s, got.dtheta_rad, got.dvel_m_s)
+
+
+def test_released_pages_leave_the_resident_set():
+    """1e6 samples (56 MB) written: resident; released: under 1 MB of them stays
+    resident, and reading a window maps that window alone."""
+    buf, th, got, arrays = _filled(2)
     written, mapped = _resident_mb(arrays)
     assert mapped > 50 and written > 50
     buf.release()
@@ -95,13 +101,7 @@ def test_consecutive_puts_into_one_segment_adjoin():
 def test_a_window_release_unmaps_that_window_alone():
     """Samples 2000-3000 s of 5000 s at 200 Hz released: their ~11 MB leave the resident
     set, the other ~45 MB stay."""
-    _, th, _, pieces = _pieces(40, 25000, seed=5)
-    buf = StreamBuffer()
-    buf.capacity_hint = 10 ** 6
-    for p in pieces:
-        buf.add(p)
-    got = buf.get()
-    arrays = (got.time_s, got.dtheta_rad, got.dvel_m_s)
+    buf, th, got, arrays = _filled(5)
     full, _ = _resident_mb(arrays)
     buf.release(2000.0, 3000.0)
     left, _ = _resident_mb(arrays)
