@@ -87,7 +87,7 @@ class ChunkedElimination:
         self._eliminated.update(gone)
         self._separator = None
         self._chunks.append(self._compact(tree, gone))
-        self._arena.release([c.span for c in self._chunks[-1]])
+        self._arena.release()
 
     def separator(self) -> tuple[gtsam.VectorValues, Callable[[int], np.ndarray]]:
         """The carried variables' solution given everything added so far, and a function
@@ -202,7 +202,7 @@ class ChunkedElimination:
                 sol = np.linalg.solve(c.r, rhs)      # R is upper triangular: no pivoting
                 for k, a, b in zip(c.frontals, c.offsets[:-1], c.offsets[1:], strict=True):
                     out.insert(k, sol[a:b])
-            self._arena.release([c.span for c in chunk])
+            self._arena.release()
         return out
 
 
@@ -223,11 +223,6 @@ class _Clique:
 
     def _block(self) -> np.ndarray:
         return self.arena.get(self.handle, self.shape)
-
-    @property
-    def span(self) -> tuple[tuple[int, int], int]:
-        """(handle, size) of its numbers in the arena (MappedArena.release)."""
-        return self.handle, self.shape[0] * self.shape[1]
 
     @property
     def r(self) -> np.ndarray:

@@ -129,11 +129,6 @@ def _interval_rows(m: dict) -> np.ndarray:
 
 #: Intervals per block of _measurements (~30 MB of per-sample arrays at 100 Hz).
 MEASURE_BLOCK = 500
-#: A block's reads of the streams lie within this many seconds of its keyframes (the
-#: widest: the outage bridging, 4 s; the stamps moved by the time offset, TAU_LIN_MAX_S):
-#: its pages are released by that window (the pieces added while streaming fall in a
-#: later chunk's), and everything at the end of a pass over the whole log.
-RELEASE_MARGIN_S = 30.0
 
 
 def _joined(parts: list[dict]) -> dict:
@@ -177,9 +172,8 @@ class _MappedRows:
                 if arena is None:
                     arena = self._arenas[k] = MappedArena(
                         self._intervals * int(np.prod(arr.shape[1:])))
-                handle = arena.put(arr)
-                self._parts.setdefault(k, []).append((handle, arr.shape))
-                arena.release([(handle, arr.size)])
+                self._parts.setdefault(k, []).append((arena.put(arr), arr.shape))
+                arena.release()
 
     def joined(self) -> dict:
         """Per key one view over every part, or where the parts' sub-sample counts differ
@@ -209,7 +203,10 @@ _KEYFRAME_KEYS = ("times", "rest", "on_ref", "rate_b")
 
 def _joined_keyframes(statics: list[dict]) -> dict:
     """The per-keyframe static inputs of consecutive blocks (each block holds its last
-    keyframe, the next block's first), joined."""
+    keyframe, the next block's first), joined; the blocks then hold views of the joined
+    arrays, so the rows are kept once. A block's last row becomes the next block's first:
+    the same keyframe and reference sample (its interval's gravity is the next block's),
+    and a block's own computations read its intervals' starts only."""
     if len(statics) == 1:
         return {k: statics[0][k] for k in (*_KEYFRAME_KEYS, "ref")}
     out = {k: np.concatenate([st[k][:-1] for st in statics[:-1]] + [statics[-1][k]])
@@ -218,6 +215,14 @@ def _joined_keyframes(statics: list[dict]) -> dict:
     out["ref"] = problem.ReferenceAtKeyframes(**{
         f: np.concatenate([r.__dict__[f][:-1] for r in refs[:-1]] + [refs[-1].__dict__[f]])
         for f in refs[0].__dict__})
+    start = 0
+    for st in statics:
+        rows = slice(start, start + st["times"].size)
+        for k in _KEYFRAME_KEYS:
+            st[k] = out[k][rows]
+        st["ref"] = problem.ReferenceAtKeyframes(
+            **{f: v[rows] for f, v in out["ref"].__dict__.items()})
+        start = rows.stop - 1
     return out
 
 
@@ -558,9 +563,7 @@ class Smoother:
             if mapped is not None:
                 mapped.take(part)
             parts.append(part)
-            self._release_streams(st["times"])
-        if mapped is not None:
-            self._release_streams()          # a pass's end: whatever else it read
+            self._release_streams()
         out = _joined_keyframes(statics)
         out.update(_joined(parts))
         if mapped is not None:
@@ -579,10 +582,8 @@ class Smoother:
         blocks' static inputs."""
         statics = []
         for a, b in _blocks(self._final_ranges(kf.size - 1)):
-            known = (a, b) in self._static_cache
             statics.append(self._static(kf, a, b))
-            if not known:
-                self._release_streams(statics[-1]["times"])
+            self._release_streams()
         return _joined_keyframes(statics)["ref"]
 
     def reference_outages(self) -> list[tuple[float, float]]:
@@ -597,14 +598,10 @@ class Smoother:
             release_pages(ref_t)
         return out
 
-    def _release_streams(self, times: np.ndarray | None = None) -> None:
-        """Give the stream buffers' pages back to the kernel (memscal.graph.stream_buffer):
-        those of the samples within RELEASE_MARGIN_S of a block's keyframe ``times`` (what
-        the block read, and the pieces added since the last chunk), else all."""
-        window = (None, None) if times is None else (times[0] - RELEASE_MARGIN_S,
-                                                     times[-1] + RELEASE_MARGIN_S)
+    def _release_streams(self) -> None:
+        """Give the stream buffers' pages back to the kernel (memscal.graph.stream_buffer)."""
         for buf in (self._mems, self._ref, self._rimu):
-            buf.release(*window)
+            buf.release()
 
     def _block_measurements(self, st: dict, lo: int, hi: int, lin: _Lin) -> dict:
         """_measurements' per-interval outputs for one block lo..hi-1 (``st``: its static
@@ -784,13 +781,21 @@ class Smoother:
     def _drift_factors(self, lo: int, n_int: int, ld: dict, ld_prev: dict, m: dict,
                        u_prev: np.ndarray | None, d_all: np.ndarray) -> list:
         """The drift's Gauss-Markov factors of intervals lo..lo+n_int-1 under the prior's
-        drift model (fx.drift_factors)."""
+        drift model (fx.drift_factors), made MEASURE_BLOCK intervals at a time (its
+        per-interval blocks on C, held for the whole log at once, were ~2.5 kB per
+        interval)."""
         phi_a, phi_g, q = drift_process(self.prior, m["dt"], lo)
-        d_prev = np.vstack([d_all[lo - 1:lo] if lo > 0 else np.zeros((1, 6)),
-                            d_all[lo:lo + n_int - 1]])
-        return fx.drift_factors(lo, ld, ld_prev, phi_a, phi_g, q,
-                                {k: m[k] for k in _INTERVAL_KEYS}, u_prev,
-                                d_all[lo:lo + n_int], d_prev)
+        iv = {k: m[k] for k in _INTERVAL_KEYS}
+        out = []
+        for a in range(0, n_int, MEASURE_BLOCK):
+            b, k0 = min(a + MEASURE_BLOCK, n_int), lo + a
+            d_prev = np.vstack([d_all[k0 - 1:k0] if k0 > 0 else np.zeros((1, 6)),
+                                d_all[k0:lo + b - 1]])
+            out += fx.drift_factors(k0, ld, ld_prev if a == 0 else ld, phi_a[a:b],
+                                    phi_g[a:b], q[a:b], {k: v[a:b] for k, v in iv.items()},
+                                    u_prev if a == 0 else {k: v[a - 1] for k, v in iv.items()},
+                                    d_all[k0:lo + b], d_prev)
+        return out
 
     def _zero_biases(self, lo: int, hi: int) -> gtsam.Values:
         """Values holding B(lo) .. B(hi-1) at zero. Each bias is made once, as the chunks

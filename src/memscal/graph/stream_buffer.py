@@ -3,7 +3,7 @@ kept in an unlinked temporary file mapped into memory, so that the process's res
 memory holds only the pages in use, not the drive.
 
 Every pass over the log (the streaming chunks, each full relinearization) reads the samples
-around one chunk at a time. ``release()`` after each gives those pages back to the kernel
+around one chunk at a time. ``release()`` after each gives the pages back to the kernel
 (``madvise(MADV_DONTNEED)``): they stay in the page cache, which the kernel writes to the
 file and reclaims under pressure, and the next read maps them again (a minor page fault).
 The file takes the stream's size on disk (~150 MB per hour of a 200-Hz MEMS unit with a
@@ -48,21 +48,12 @@ def _mapped(shape: tuple[int, ...], dtype) -> np.memmap:
         return np.memmap(f, dtype=dtype, mode="r+", shape=shape)
 
 
-def _release(arr: np.memmap | None, start: int = 0, stop: int | None = None) -> None:
-    """Unmap the pages of ``arr``'s elements start..stop-1 along its first axis (all
-    without bounds): the kernel walks the page tables of the range, so a release of a
-    window costs the window's size, not the mapping's."""
+def _release(arr: np.memmap | None) -> None:
+    """Unmap every page of a file-backed array (the kernel skips what is not mapped: 3 us
+    for a 1-GB mapping with nothing resident, measured)."""
     mm = getattr(arr, "_mmap", None)
-    if mm is None:
-        return
-    if start == 0 and stop is None:
+    if mm is not None:
         mm.madvise(mmap.MADV_DONTNEED)
-        return
-    row = arr.strides[0] if arr.ndim else arr.itemsize
-    a = (start * row) // mmap.PAGESIZE * mmap.PAGESIZE
-    b = min(len(mm), (arr.shape[0] if stop is None else stop) * row)
-    if b > a:
-        mm.madvise(mmap.MADV_DONTNEED, a, b - a)
 
 
 def _grown(buf: np.memmap, used: int, need: int) -> np.memmap:
@@ -72,8 +63,8 @@ def _grown(buf: np.memmap, used: int, need: int) -> np.memmap:
     for a in range(0, used, _COPY_BLOCK):
         b = min(a + _COPY_BLOCK, used)
         grown[a:b] = buf[a:b]
-        _release(buf, a, b)
-        _release(grown, a, b)
+        _release(buf)
+        _release(grown)
     return grown
 
 
@@ -128,18 +119,10 @@ class StreamBuffer:
                                        for k, v in self._arrays.items()})
         return self._view
 
-    def release(self, t0_s: float | None = None, t1_s: float | None = None) -> None:
-        """Unmap the pages of the samples stamped t0_s..t1_s (s; every page without
-        bounds) from this process; their contents stay."""
-        if self._arrays is None:
-            return
-        start, stop = 0, None
-        if t0_s is not None:
-            t = self.get().time_s
-            start, stop = (int(i) for i in np.searchsorted(t, [t0_s, t1_s]))
-            stop = min(stop + 1, self.n)
-        for arr in self._arrays.values():
-            _release(arr, start, stop)
+    def release(self) -> None:
+        """Unmap every page of the arrays from this process (their contents stay)."""
+        for arr in (self._arrays or {}).values():
+            _release(arr)
 
 
 class MappedArena:
@@ -178,16 +161,7 @@ class MappedArena:
     def segments(self) -> int:
         return len(self._segments)
 
-    def release(self, handles=None) -> None:
-        """Unmap the pages of the arrays put under ``handles`` (all pages without them)
-        from this process; the contents stay."""
-        if handles is None:
-            for seg in self._segments:
-                _release(seg)
-            return
-        spans: dict[int, list[int]] = {}
-        for (i, off), size in handles:
-            lo_hi = spans.setdefault(i, [off, off + size])
-            lo_hi[0], lo_hi[1] = min(lo_hi[0], off), max(lo_hi[1], off + size)
-        for i, (lo, hi) in spans.items():
-            _release(self._segments[i], lo, hi)
+    def release(self) -> None:
+        """Unmap every page from this process (the contents stay)."""
+        for seg in self._segments:
+            _release(seg)
