@@ -227,10 +227,12 @@ def _joined_keyframes(statics: list[dict]) -> dict:
 
 
 def _release_pseudo(m: dict) -> None:
-    """Unmap the pages of the pseudo-samples read so far (where file-backed)."""
+    """Unmap the pages of the pseudo-samples read so far (where file-backed; a list of
+    per-interval rows spans its arena's first and, where it grew, last segment)."""
     for k in _PSEUDO_KEYS:
         v = m.get(k)
-        release_pages(v[0] if isinstance(v, list) and v else v)
+        for arr in ((v[0], v[-1]) if isinstance(v, list) and v else (v,)):
+            release_pages(arr)
 
 
 def _interval_of_row(row: np.ndarray) -> dict:
