@@ -197,9 +197,9 @@ class ChunkedElimination:
             for c in chunk:
                 # the parents' solution read back from the result: held once (~0.35 kB
                 # per keyframe), not also in a dict of numpy arrays
-                rhs = (c.d - c.s @ np.concatenate([out.at(k) for k in c.parents])
-                       if c.parents else c.d)
-                sol = np.linalg.solve(c.r, rhs)      # R is upper triangular: no pivoting
+                r, sm, d = c.rsd()
+                rhs = d - sm @ np.concatenate([out.at(k) for k in c.parents]) if c.parents else d
+                sol = np.linalg.solve(r, rhs)        # R is upper triangular: no pivoting
                 for k, a, b in zip(c.frontals, c.offsets[:-1], c.offsets[1:], strict=True):
                     out.insert(k, sol[a:b])
             self._arena.release()
@@ -221,20 +221,11 @@ class _Clique:
         self.handle, block = arena.allocate(self.shape)
         block[:, :n], block[:, n:-1], block[:, -1] = r, s, d
 
-    def _block(self) -> np.ndarray:
-        return self.arena.get(self.handle, self.shape)
-
-    @property
-    def r(self) -> np.ndarray:
-        return self._block()[:, :self.shape[0]]
-
-    @property
-    def s(self) -> np.ndarray:
-        return self._block()[:, self.shape[0]:-1]
-
-    @property
-    def d(self) -> np.ndarray:
-        return self._block()[:, -1]
+    def rsd(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Views of R, S and d in the arena (one read of the block)."""
+        block = self.arena.get(self.handle, self.shape)
+        n = self.shape[0]
+        return block[:, :n], block[:, n:-1], block[:, -1]
 
 
 def _conditional_covariance(cond: gtsam.GaussianConditional) -> np.ndarray:

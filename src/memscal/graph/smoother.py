@@ -236,15 +236,14 @@ def _release_pseudo(m: dict) -> None:
 
 
 def _interval_of_row(row: np.ndarray) -> dict:
-    out = {"u_a": row[0:3], "u_g": row[3:6], "du_a": row[6:9], "du_g": row[9:12]}
+    """The _INTERVAL_KEYS of one interval's row (93,) or of many rows (n, 93)
+    (_interval_rows), as views."""
+    lead = row.shape[:-1]
+    out = {"u_a": row[..., 0:3], "u_g": row[..., 3:6], "du_a": row[..., 6:9],
+           "du_g": row[..., 9:12]}
     for i, k in enumerate(_MAPS):
-        out[k] = row[12 + 27 * i:39 + 27 * i].reshape(3, 9)
+        out[k] = row[..., 12 + 27 * i:39 + 27 * i].reshape(*lead, 3, 9)
     return out
-
-
-def matrix_maps(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(m_aa, m_ag, m_gg) (n, 3, 9) of interval rows (_interval_rows)."""
-    return tuple(rows[:, 12 + 27 * i:39 + 27 * i].reshape(-1, 3, 9) for i in range(3))
 
 
 def _matrix_maps(dth, dv, dt, rel, lin) -> dict:
@@ -1505,12 +1504,9 @@ class Smoother:
             raise MemscalError("not enough overlapping MEMS and reference data to calibrate")
         t0 = time.perf_counter()
         est = self.theta.retract(self.elim.solve(release=True))
-        rows = np.concatenate(self._u_chunks)
-        self._u_chunks = []
         drift = self._drift_series(est, self._chunk_lins,
-                                   {"du_a": rows[:, 6:9], "du_g": rows[:, 9:12],
-                                    **dict(zip(_MAPS, matrix_maps(rows), strict=True))})
-        del rows
+                                   _interval_of_row(np.concatenate(self._u_chunks)))
+        self._u_chunks = []
         history = []
         sigma = np.sqrt(np.diag(self.elim.covariance(fx.C_KEY)))
         c_lin = est.atVector(fx.C_KEY)
